@@ -1,0 +1,1 @@
+"""The command-line interface: typer + rich only (no torch, gymnasium or mujoco at import)."""

@@ -1,0 +1,41 @@
+"""The ``skimo`` application: builds the typer app and registers the commands (nothing else)."""
+
+from __future__ import annotations
+
+import typer
+
+from skimo_cli import __version__
+from skimo_cli.cli.commands import data, presets
+
+app = typer.Typer(
+    name="skimo",
+    help="SkiMo: skill-based model-based RL (Shi, Lim & Lee, CoRL 2022) from the command line.",
+    no_args_is_help=True,
+    add_completion=True,
+    pretty_exceptions_show_locals=False,
+)
+app.add_typer(data.app, name="data")
+app.add_typer(presets.app, name="presets")
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"skimo {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
+    ),
+) -> None:
+    """SkiMo: skill-based model-based RL (Shi, Lim & Lee, CoRL 2022) from the command line."""
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

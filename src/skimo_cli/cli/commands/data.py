@@ -1,0 +1,124 @@
+"""``skimo data fetch|info``: offline task-agnostic datasets."""
+
+from __future__ import annotations
+
+from enum import Enum
+
+import typer
+from rich.table import Table
+
+from skimo_cli import api
+from skimo_cli.cli.common import err_console, guarded, out_console, print_json, progress_bar
+
+app = typer.Typer(help="Fetch, import, generate and inspect the offline task-agnostic datasets.", no_args_is_help=True)
+
+DATA_DIR_HELP = "Data root (default: $SKIMO_DATA_DIR, else ~/.cache/skimo/data)."
+
+
+class DatasetName(str, Enum):
+    maze = "maze"
+    kitchen = "kitchen"
+    calvin = "calvin"
+
+
+class Source(str, Enum):
+    official = "official"
+    generate = "generate"
+
+
+@app.command("fetch")
+@guarded
+def fetch(
+    dataset: DatasetName = typer.Argument(..., help="Which dataset: maze, kitchen or calvin."),
+    source: Source | None = typer.Option(
+        None,
+        "--source",
+        help="official: download the authors' file (Google Drive). generate: build it here "
+        "(Maze). Default: convert an already downloaded official copy if present, else generate.",
+    ),
+    from_file: str | None = typer.Option(
+        None, "--from", help="Import a local copy of the official gzip-pickle file instead of downloading."
+    ),
+    episodes: int = typer.Option(3046, "--episodes", help="Trajectories to generate (generate only; the paper's Maze set has 3,046)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the generator (same seed, same data)."),
+    jobs: int = typer.Option(1, "--jobs", "-j", help="Worker processes for generation."),
+    data_dir: str | None = typer.Option(None, "--data-dir", help=DATA_DIR_HELP),
+    force: bool = typer.Option(False, "--force", help="Replace an existing dataset."),
+    json_: bool = typer.Option(False, "--json", help="Print the resulting dataset summary as JSON."),
+) -> None:
+    """Create a dataset under the data root in skimo's own (pickle-free) format."""
+    con = err_console()
+    unit = "bytes" if source is Source.official else ""
+    label = "downloading" if source is Source.official else "trajectories"
+    with progress_bar(label, None if unit else episodes, unit=unit) as update:
+        summary = api.data_fetch(
+            dataset.value,
+            source=source.value if source else None,
+            from_file=from_file,
+            episodes=episodes,
+            seed=seed,
+            jobs=jobs,
+            data_dir=data_dir,
+            force=force,
+            progress=update,
+            on_stage=lambda msg: con.print(f"[dim]{msg}[/]"),
+        )
+    if json_:
+        print_json(summary)
+        return
+    if summary["status"] == "exists":
+        con.print(
+            f"[yellow]{summary['path']} already exists[/] ({summary['num_trajectories']} trajectories); "
+            "pass --force to rebuild it"
+        )
+    _render_summary(summary)
+
+
+@app.command("info")
+@guarded
+def info(
+    dataset: str = typer.Argument(..., help="A dataset name under the data root (maze, kitchen, calvin) or a path."),
+    data_dir: str | None = typer.Option(None, "--data-dir", help=DATA_DIR_HELP),
+    json_: bool = typer.Option(False, "--json", help="Print JSON."),
+) -> None:
+    """Counts, lengths, dimensions, source and (Maze) cell coverage of a dataset."""
+    summary = api.data_info(dataset, data_dir)
+    if json_:
+        print_json(summary)
+        return
+    _render_summary(summary)
+
+
+def _render_summary(s: dict) -> None:
+    con = out_console()
+    table = Table(title=f"dataset {s['name']}", title_justify="left", show_header=False)
+    table.add_column("key", style="bold")
+    table.add_column("value")
+    src = s.get("source") or {}
+    lengths = s["lengths"]
+    rows = [
+        ("path", s["path"]),
+        ("env", str(s.get("env"))),
+        ("source", ", ".join(f"{k}={v}" for k, v in src.items()) if isinstance(src, dict) else str(src)),
+        ("trajectories", f"{s['num_trajectories']:,}"),
+        ("steps", f"{s['num_steps']:,}"),
+        ("obs / action dim", f"{s['obs_dim']} / {s['action_dim']}"),
+        (
+            "length min / median / mean / max",
+            f"{lengths['min']} / {lengths['median']:.0f} / {lengths['mean']:.1f} / {lengths['max']}",
+        ),
+        ("≥ 101 steps", f"{100 * s['trajectories_ge_101_steps']:.1f}%"),
+    ]
+    if "maze_coverage" in s:
+        cov = s["maze_coverage"]
+        rows.append(("maze cells visited", f"{cov['cells_visited']} of {cov['free_cells']} free ({100 * cov['fraction']:.1f}%)"))
+    rows.append(("sha256", str(s.get("data_sha256"))))
+    for k, v in rows:
+        table.add_row(k, v)
+    con.print(table)
+    hist = s["length_histogram"]
+    peak = max(hist["counts"]) or 1
+    con.print("[bold]length histogram[/]")
+    for i, c in enumerate(hist["counts"]):
+        lo, hi = hist["edges"][i], hist["edges"][i + 1]
+        con.print(f"  {lo:7.0f}–{hi:<7.0f} {'█' * max(1 if c else 0, round(30 * c / peak))} {c}")

@@ -1,0 +1,81 @@
+"""Shared CLI helpers: consoles, JSON output, error handling, progress bars."""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any, TypeVar
+
+import typer
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+
+from skimo_cli.errors import PresetError, SkimoError
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def out_console() -> Console:
+    return Console(soft_wrap=True)
+
+
+def err_console() -> Console:
+    return Console(stderr=True, soft_wrap=True)
+
+
+def print_json(obj: Any) -> None:
+    """Machine-readable output on stdout (one JSON document)."""
+    sys.stdout.write(json.dumps(obj, indent=2, default=str) + "\n")
+    sys.stdout.flush()
+
+
+def guarded(fn: F) -> F:
+    """Turn a :class:`SkimoError` into one line per problem on stderr and its exit code."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except SkimoError as e:
+            con = err_console()
+            lines = e.problems if isinstance(e, PresetError) and e.problems else [e.message]
+            for line in lines:
+                con.print(f"[bold red]error:[/] {line}", markup=True, highlight=False)
+            raise typer.Exit(e.exit_code) from None
+        except KeyboardInterrupt:
+            err_console().print("[yellow]interrupted[/]")
+            raise typer.Exit(130) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+@contextmanager
+def progress_bar(description: str, total: int | None, unit: str = "") -> Iterator[Callable[[int, int | None], None]]:
+    """A rich progress bar on stderr; yields ``update(done, total)``. Static when not a TTY."""
+    con = err_console()
+    columns = [
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn() if unit != "bytes" else TextColumn("{task.completed:,.0f} B"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+    ]
+    with Progress(*columns, console=con, disable=not con.is_terminal, transient=False) as prog:
+        task = prog.add_task(description, total=total)
+
+        def update(done: int, tot: int | None = None) -> None:
+            if tot is not None:
+                prog.update(task, total=tot)
+            prog.update(task, completed=done)
+
+        yield update

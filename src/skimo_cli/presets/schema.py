@@ -1,0 +1,363 @@
+"""The preset schema: every hyperparameter of the paper's Table 2, with range checks.
+
+Presets are validated once, at the edge (``skimo_cli.presets.loader``), and are immutable
+afterwards (``frozen=True``); unknown keys are errors (``extra="forbid"``). Every field has a
+description: it is the documentation (``docs/presets.md`` is generated from it).
+
+Where the official code (clvrai/skimo + youngwoon/robot-learning@skimo) disagrees with Table 2
+or Algorithms 1-3 of the appendix, the difference is a named field whose default is the paper's
+value and whose description names the official value (algorithm.md §8); the overlay
+``presets/official.yaml`` switches all of them to the official behaviour.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+EnvKind = Literal["maze", "kitchen", "misaligned_kitchen", "calvin"]
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+class EnvConfig(_Frozen):
+    """The environment of appendix C.3."""
+
+    kind: EnvKind = Field(description="Which of the paper's four environments (appendix C.3).")
+    gym_id: str = Field(description="Gymnasium id registered by `import skimo_cli.envs`.")
+    dataset: str = Field(
+        description="Name of the task-agnostic offline dataset under the data root "
+        "(`skimo data fetch NAME`). Mis-aligned Kitchen shares Kitchen's data."
+    )
+    obs_dim: int = Field(gt=0, description="Observation dimension (C.3: Maze 4, Kitchen 30, CALVIN 21).")
+    action_dim: int = Field(gt=0, description="Primitive action dimension (Maze 2, Kitchen 9, CALVIN 7).")
+    episode_length: int = Field(
+        gt=0, description="Maximum episode length in env steps (Maze 2000, Kitchen 280, CALVIN 360)."
+    )
+    tasks: tuple[str, ...] = Field(
+        min_length=1,
+        description="The downstream task: the goal for Maze, the ordered subtasks for Kitchen and CALVIN.",
+    )
+    reward: str = Field(description="How the downstream reward is given (C.3), in words.")
+    state_normalization: bool = Field(
+        description="Table 2 'State normalization': Maze normalises position/40 - 0.5 and "
+        "velocity/10 before every encoder and as the reconstruction target (algorithm.md §6.4)."
+    )
+    reward_scale: float = Field(
+        default=1.0,
+        gt=0,
+        description="Multiplier on the summed skill reward stored in the replay buffer "
+        "(algorithm.md §5). 1 for every preset: our CALVIN adapter already gives 1 per subtask "
+        "(the official env gives 100 and scales by 0.01).",
+    )
+
+
+class ModelConfig(_Frozen):
+    """Network architecture (Table 2, 'Model architecture'; algorithm.md §1)."""
+
+    num_layers: int = Field(
+        default=5,
+        ge=2,
+        le=16,
+        description="Table 2 '# Layers of O, p, pi_L, E, D, pi, R, Q': Linear layers per MLP.",
+    )
+    activation: Literal["elu", "relu", "silu", "tanh"] = Field(
+        default="elu", description="Table 2 'Activation function'."
+    )
+    hidden_dim: int = Field(gt=0, description="Table 2 'Hidden dimension' (Maze/Kitchen 128, CALVIN 256).")
+    state_embed_dim: int = Field(
+        gt=0, description="Table 2 'State embedding dimension' d_h (Maze 128, Kitchen/CALVIN 256)."
+    )
+    skill_dim: int = Field(default=10, gt=0, description="Table 2 'Skill dimension' of z.")
+    skill_horizon: int = Field(
+        default=10, ge=1, le=100, description="Table 2 'Skill horizon (H)': env steps per skill."
+    )
+    skill_encoder: Literal["mlp", "lstm"] = Field(
+        description="Table 2 'Skill encoder (q)': a 5-layer MLP over the H flattened actions and "
+        "the first state's embedding (Maze) or an LSTM over (action, embedding) pairs (Kitchen, CALVIN)."
+    )
+    skill_encoder_hidden_dim: int = Field(
+        default=128, gt=0, description="Table 2 'Skill encoder hidden dimension' (LSTM units / MLP width)."
+    )
+    state_encoder_layers: int = Field(
+        default=5,
+        ge=1,
+        le=16,
+        description="Linear layers of the state encoders E and E^L. Paper (Table 2): 5. "
+        "Official code: 2 (ob->hidden, ELU, hidden->embedding).",
+    )
+    obs_decoder_layers: int = Field(
+        default=5,
+        ge=1,
+        le=16,
+        description="Linear layers of the observation decoder O. Paper (Table 2): 5. Official code: 3.",
+    )
+    low_level_encoder: Literal["separate", "shared"] = Field(
+        default="separate",
+        description="State encoder of the low-level policy and skill encoder. 'separate': its own "
+        "E^L (official code, algorithm.md §1.2). 'shared': E_psi, as Algorithm 3 line 11 writes "
+        "pi_L(E_psi(s), z). Default 'separate', the architecture the pre-training gradient routing "
+        "of the paper's Eq. 5 is specified for.",
+    )
+    mean_bound: float = Field(
+        default=5.0, gt=0, description="Pre-tanh Gaussian means are bounded as b*tanh(m/b) (algorithm.md §1.1)."
+    )
+    log_std_min: float = Field(default=-10.0, description="Lower clamp of the Gaussian heads' log-std.")
+    log_std_max: float = Field(default=2.0, description="Upper clamp of the Gaussian heads' log-std.")
+    kl_samples: int = Field(
+        default=100,
+        ge=1,
+        le=10000,
+        description="Reparameterised samples of the Monte-Carlo KL between TanhNormals (algorithm.md §1.1).",
+    )
+    max_divergence: float = Field(
+        default=100.0, gt=0, description="Each Monte-Carlo KL is clipped to +-this value."
+    )
+
+    @model_validator(mode="after")
+    def _check(self) -> ModelConfig:
+        if self.log_std_min >= self.log_std_max:
+            raise ValueError(
+                f"log_std_min ({self.log_std_min}) must be below log_std_max ({self.log_std_max})"
+            )
+        return self
+
+
+class PretrainConfig(_Frozen):
+    """Skill and skill-dynamics pre-training (Table 2 'Pre-training'; Algorithm 1; Eq. 5)."""
+
+    batch_size: int = Field(default=512, gt=0, description="Table 2 'Pre-training batch size'.")
+    minibatches_per_step: int = Field(
+        default=5,
+        gt=0,
+        description="Table 2 '# Training mini-batches per update': gradient updates per pre-training step.",
+    )
+    steps: int = Field(
+        default=200_000,
+        gt=0,
+        description="Pre-training steps (each of `minibatches_per_step` updates). Official: 200,000 "
+        "(1M gradient updates); not in Table 2.",
+    )
+    num_skills: int = Field(
+        gt=0,
+        description="N skills per training window: windows of N*H+1 steps (algorithm.md §2.1). "
+        "Defaults to the planning horizon of Table 2 (Maze 10, Kitchen 3, CALVIN 1). Official "
+        "code: equals its planning horizon, 10 for Kitchen.",
+    )
+    lr: float = Field(
+        default=1e-3, gt=0, description="Table 2 'Model-Actor joint learning rate' lambda_[theta,psi]."
+    )
+    separate_lr: float = Field(
+        default=1e-3,
+        gt=0,
+        description="Learning rate of each of the three optimisers when joint_training is false (algorithm.md §2.4).",
+    )
+    encoder_kl_coef: float = Field(
+        default=1e-4, ge=0, description="Table 2 'Encoder KL regularization (beta)'."
+    )
+    recon_coef: float = Field(default=1.0, ge=0, description="Table 2 'Reconstruction loss coefficient (lambda_O)'.")
+    consistency_coef: float = Field(
+        default=2.0, ge=0, description="Table 2 'Consistency loss coefficient (lambda_L)'."
+    )
+    bc_coef: float = Field(default=2.0, ge=0, description="Table 2 'Low-level actor loss coefficient (lambda_BC)'.")
+    rho: float = Field(default=0.5, gt=0, le=1, description="Table 2 'Planning discount (rho)'.")
+    prior_coef: float = Field(default=1.0, ge=0, description="Table 2 'Skill prior loss coefficient (lambda_SP)'.")
+    joint_training: bool = Field(
+        default=True,
+        description="Jointly train skills and skill dynamics with one optimiser, the consistency "
+        "loss shaping the skills (SkiMo). false: 'SkiMo w/o joint training' (Table 1): skills "
+        "enter the dynamics detached, three optimisers (algorithm.md §2.4).",
+    )
+    grad_clip: float = Field(default=100.0, gt=0, description="Global grad-norm clip (official code; not in Table 2).")
+    adam_eps: float = Field(default=1e-7, gt=0, description="Adam epsilon (official code; not in Table 2).")
+    target_update_freq: int = Field(default=2, gt=0, description="Target network update every this many updates.")
+    target_tau: float = Field(default=0.01, gt=0, le=1, description="Target update tau: target <- (1-tau) target + tau online.")
+    val_fraction: float = Field(
+        default=0.01,
+        ge=0,
+        lt=0.5,
+        description="Last fraction of trajectories (file order, not shuffled) held out for validation (algorithm.md §6.2).",
+    )
+    log_every: int = Field(default=100, gt=0, description="Pre-training steps between metrics.jsonl lines.")
+    val_every: int = Field(default=500, gt=0, description="Pre-training steps between validation passes.")
+    checkpoint_every: int = Field(default=5000, gt=0, description="Pre-training steps between checkpoints.")
+    log_windows: int = Field(
+        default=4, ge=0, description="Validation windows whose real vs imagined states are logged to MCAP."
+    )
+
+
+class RLConfig(_Frozen):
+    """Downstream RL (Table 2 'Downstream RL'; Algorithm 3; Eqs. 6-7)."""
+
+    model_lr: float = Field(default=1e-3, gt=0, description="Table 2 'Model learning rate'.")
+    actor_lr: float = Field(default=1e-3, gt=0, description="Table 2 'Actor learning rate'.")
+    planning_horizon: int = Field(
+        gt=0, le=100, description="Table 2 'Planning horizon (N)' in skills (Maze 10, Kitchen 3, CALVIN 1). Official Kitchen: 10."
+    )
+    batch_size: int = Field(gt=0, description="Table 2 'Batch size' (Maze 128, Kitchen/CALVIN 256).")
+    minibatches_per_update: int = Field(default=10, gt=0, description="Table 2 '# Training mini-batches per update'.")
+    alpha: float = Field(
+        ge=0, description="Table 2 'Prior divergence coefficient (alpha)': initial (Maze) or fixed value."
+    )
+    alpha_lr: float = Field(
+        ge=0, description="Table 2 'Alpha learning rate'; 0 keeps alpha fixed (Kitchen, CALVIN)."
+    )
+    target_divergence: float | None = Field(
+        default=None,
+        gt=0,
+        description="Table 2 'Target divergence' for alpha auto-tuning (Maze 3; N/A elsewhere).",
+    )
+    warmup_steps: int = Field(ge=0, description="Table 2 '# Warm up step': env steps with prior skills before updates.")
+    env_steps_per_update: int = Field(default=500, gt=0, description="Table 2 '# Environment step per update'.")
+    buffer_size: int = Field(
+        default=1_000_000,
+        gt=0,
+        description="Table 2 'Replay buffer size' in high-level transitions. Official: counted in episodes.",
+    )
+    target_update_freq: int = Field(default=2, gt=0, description="Table 2 'Target update frequency'.")
+    target_tau: float = Field(default=0.01, gt=0, le=1, description="Table 2 'Target update tau'.")
+    gamma: float = Field(default=0.99, gt=0, le=1, description="Table 2 'Discount factor (gamma)'.")
+    rho: float = Field(default=0.5, gt=0, le=1, description="Table 2 'Planning discount (rho)' in the model/actor losses.")
+    consistency_coef: float = Field(default=2.0, ge=0, description="Consistency coefficient lambda_L of Eq. 6.")
+    reward_coef: float = Field(default=0.5, ge=0, description="Table 2 'Reward loss coefficient (lambda_R)'.")
+    value_coef: float = Field(default=0.1, ge=0, description="Table 2 'Value loss coefficient (lambda_Q)'.")
+    reward_value_terms: Literal["paper", "official"] = Field(
+        default="paper",
+        description="Eq. 6 reward/value terms. 'paper': rho-weighted rollout terms with lambda_R, "
+        "lambda_Q. 'official': also an unweighted term on each encoded ground-truth state, and "
+        "the reward weight multiplied by a hard-coded 0.5 (effective 0.25) (algorithm.md §3.2, §8 #7-8).",
+    )
+    actor_objective: Literal["imagined", "h0"] = Field(
+        default="imagined",
+        description="Eq. 7 actor objective. 'imagined': Q on imagined latent rollouts "
+        "h_{t+1} = D(h_t, pi(h_t)) (paper). 'h0': the official code's quirk, N one-step terms at the "
+        "first encoded state (algorithm.md §3.3, §8 #14).",
+    )
+    prior_reg_critic: bool = Field(
+        default=False,
+        description="Subtract alpha*KL(pi||prior) from the TD bootstrap. Off in SkiMo; on for SkiMo+SAC (algorithm.md §3.2).",
+    )
+    freeze_model: bool = Field(
+        default=False, description="Freeze E and D during downstream RL (appendix A.3 ablation)."
+    )
+    use_cem: bool = Field(default=True, description="Plan with CEM (false: 'SkiMo w/o CEM', act with the policy).")
+    warmup_update_burst: bool = Field(
+        default=False,
+        description="At the first update after warm-up, do warmup_steps*minibatches/env_steps_per_update "
+        "extra mini-batches. Paper: no. Official code: yes (algorithm.md §5).",
+    )
+    total_steps: int = Field(default=2_000_000, gt=0, description="Downstream env steps (appendix C.1: 2M).")
+    eval_every: int = Field(default=5000, gt=0, description="Env steps between evaluation episodes.")
+    eval_episodes: int = Field(default=1, gt=0, description="Episodes per periodic evaluation (official: 1).")
+    checkpoint_every: int = Field(default=50_000, gt=0, description="Env steps between checkpoints.")
+
+    @model_validator(mode="after")
+    def _check(self) -> RLConfig:
+        if self.alpha_lr > 0 and self.target_divergence is None:
+            raise ValueError("alpha_lr > 0 needs target_divergence (auto-tuning targets it)")
+        return self
+
+
+class CEMConfig(_Frozen):
+    """CEM planning in skill space (Table 2 'CEM'; Algorithm 2; algorithm.md §4)."""
+
+    iterations: int = Field(default=6, gt=0, description="Table 2 'CEM iteration (N_CEM)'.")
+    num_samples: int = Field(default=512, gt=0, description="Table 2 '# Sampled trajectories (N_sampled)'.")
+    num_policy_trajs: int = Field(default=25, ge=0, description="Table 2 '# Policy trajectories (N_pi)'.")
+    num_elites: int = Field(default=64, gt=0, description="Table 2 '# Elites (k)'.")
+    momentum: float = Field(
+        default=0.1, ge=0, lt=1, description="Table 2 'CEM momentum': weight on the old mean."
+    )
+    temperature: float = Field(default=0.5, gt=0, description="Table 2 'CEM temperature'.")
+    max_std: float = Field(default=0.5, gt=0, description="Table 2 'Maximum std' (start of the std schedule).")
+    min_std: float = Field(default=0.01, gt=0, description="Table 2 'Minimum std' (end of the std schedule).")
+    std_decay_steps: int = Field(
+        gt=0, description="Table 2 'Std decay step' (Maze 100,000, Kitchen/CALVIN 25,000). Official Maze: 1,000,000."
+    )
+    horizon_decay_steps: int = Field(
+        gt=0,
+        description="Table 2 'Horizon decay step': planning length grows 1 -> N over this many env "
+        "steps (Maze 100,000, Kitchen/CALVIN 25,000). Official Maze: 1,000,000.",
+    )
+    std_schedule: Literal["upper_bound", "lower_bound"] = Field(
+        default="upper_bound",
+        description="How the std schedule (max_std -> min_std over std_decay_steps) bounds sigma. "
+        "'upper_bound' (paper: 'Maximum std' caps sigma, sigma >= min_std). 'lower_bound' "
+        "(official code): sigma in [schedule, std_clamp_max] (algorithm.md §8 #11).",
+    )
+    std_clamp_max: float = Field(
+        default=2.0, gt=0, description="Upper clamp of sigma with std_schedule 'lower_bound' (official: 2)."
+    )
+    init_std: float = Field(
+        default=1.0, gt=0, description="Initial sigma^0. Paper (Algorithm 2 line 1): 1. Official code: 2."
+    )
+    warm_start: bool = Field(
+        default=False,
+        description="Start mu from the previous plan shifted by one skill. Paper (Algorithm 2 "
+        "line 1): no, mu^0 = 0. Official code: yes.",
+    )
+    action_selection: Literal["gaussian", "elite"] = Field(
+        default="gaussian",
+        description="Final skill. 'gaussian' (Algorithm 2 line 8): z ~ N(mu, sigma^2). 'elite' "
+        "(official code): first skill of one elite drawn by its softmax weight, plus sigma noise in training.",
+    )
+    clamp: float = Field(
+        default=0.999, gt=0, le=1, description="Sampled skills are clamped to +-this (skills live in (-1, 1))."
+    )
+
+    @model_validator(mode="after")
+    def _check(self) -> CEMConfig:
+        total = self.num_samples + self.num_policy_trajs
+        if self.num_elites > total:
+            raise ValueError(
+                f"num_elites ({self.num_elites}) must be <= num_samples + num_policy_trajs ({total})"
+            )
+        if self.min_std > self.max_std:
+            raise ValueError(f"min_std ({self.min_std}) must be <= max_std ({self.max_std})")
+        if self.std_schedule == "lower_bound" and self.std_clamp_max < self.max_std:
+            raise ValueError(
+                f"std_clamp_max ({self.std_clamp_max}) must be >= max_std ({self.max_std})"
+            )
+        return self
+
+
+class EvalConfig(_Frozen):
+    """`skimo eval` defaults."""
+
+    episodes: int = Field(default=10, gt=0, description="Evaluation episodes.")
+    render_size: int = Field(default=256, ge=16, le=2048, description="Offscreen frame width and height in pixels.")
+    video_fps: int = Field(default=30, gt=0, le=240, description="Frames per second of evaluation videos.")
+
+
+class Preset(_Frozen):
+    """A fully resolved preset: one column of Table 2 plus the environment facts of C.3."""
+
+    name: str = Field(description="Preset name (the base preset file).")
+    description: str = Field(default="", description="One line on what the preset is for.")
+    overlays: tuple[str, ...] = Field(default=(), description="Overlays applied on top of the base, in order.")
+    seed: int = Field(default=0, ge=0, description="Random seed (every command's --seed overrides it).")
+    env: EnvConfig
+    model: ModelConfig
+    pretrain: PretrainConfig
+    rl: RLConfig
+    cem: CEMConfig
+    eval: EvalConfig = Field(default_factory=EvalConfig)
+
+    @model_validator(mode="after")
+    def _check(self) -> Preset:
+        if self.rl.env_steps_per_update < self.model.skill_horizon:
+            raise ValueError(
+                f"rl.env_steps_per_update ({self.rl.env_steps_per_update}) must be >= "
+                f"model.skill_horizon ({self.model.skill_horizon})"
+            )
+        if self.env.kind == "maze" and not (self.env.obs_dim == 4 and self.env.action_dim == 2):
+            raise ValueError("env: Maze observations are 4-D and actions 2-D")
+        return self
+
+    @property
+    def window_length(self) -> int:
+        """Steps in one pre-training window: N*H + 1 (algorithm.md §2.1)."""
+        return self.pretrain.num_skills * self.model.skill_horizon + 1

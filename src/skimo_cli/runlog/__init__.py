@@ -1,0 +1,1 @@
+"""Run directories, metrics and (later) MCAP logs: everything a run writes to disk."""

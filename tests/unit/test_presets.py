@@ -1,0 +1,222 @@
+"""Presets reproduce Table 2 column by column; schema rules reject bad values."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from skimo_cli.errors import PresetError
+from skimo_cli.presets import available_presets, load_preset, preset_from_dict, preset_to_dict
+from skimo_cli.presets.loader import presets_dir, validate_preset_file
+
+# Table 2 of the appendix (../shared/seeds/000_*.txt), one column per environment.
+# (Kitchen and Mis-aligned Kitchen share the FrankaKitchen column.)
+TABLE2 = {
+    "model.num_layers": (5, 5, 5),
+    "model.activation": ("elu", "elu", "elu"),
+    "model.hidden_dim": (128, 128, 256),
+    "model.state_embed_dim": (128, 256, 256),
+    "model.skill_encoder": ("mlp", "lstm", "lstm"),
+    "model.skill_encoder_hidden_dim": (128, 128, 128),
+    "pretrain.batch_size": (512, 512, 512),
+    "pretrain.minibatches_per_step": (5, 5, 5),
+    "pretrain.lr": (1e-3, 1e-3, 1e-3),
+    "pretrain.encoder_kl_coef": (1e-4, 1e-4, 1e-4),
+    "pretrain.recon_coef": (1, 1, 1),
+    "pretrain.consistency_coef": (2, 2, 2),
+    "pretrain.bc_coef": (2, 2, 2),
+    "pretrain.rho": (0.5, 0.5, 0.5),
+    "pretrain.prior_coef": (1, 1, 1),
+    "rl.model_lr": (1e-3, 1e-3, 1e-3),
+    "rl.actor_lr": (1e-3, 1e-3, 1e-3),
+    "model.skill_dim": (10, 10, 10),
+    "model.skill_horizon": (10, 10, 10),
+    "rl.planning_horizon": (10, 3, 1),
+    "rl.batch_size": (128, 256, 256),
+    "rl.minibatches_per_update": (10, 10, 10),
+    "env.state_normalization": (True, False, False),
+    "rl.alpha": (1, 0.5, 0.1),
+    "rl.alpha_lr": (3e-4, 0, 0),
+    "rl.target_divergence": (3, None, None),
+    "rl.warmup_steps": (50_000, 5_000, 5_000),
+    "rl.env_steps_per_update": (500, 500, 500),
+    "rl.buffer_size": (1_000_000, 1_000_000, 1_000_000),
+    "rl.target_update_freq": (2, 2, 2),
+    "rl.target_tau": (0.01, 0.01, 0.01),
+    "rl.gamma": (0.99, 0.99, 0.99),
+    "rl.reward_coef": (0.5, 0.5, 0.5),
+    "rl.value_coef": (0.1, 0.1, 0.1),
+    "cem.iterations": (6, 6, 6),
+    "cem.num_samples": (512, 512, 512),
+    "cem.num_policy_trajs": (25, 25, 25),
+    "cem.num_elites": (64, 64, 64),
+    "cem.momentum": (0.1, 0.1, 0.1),
+    "cem.temperature": (0.5, 0.5, 0.5),
+    "cem.max_std": (0.5, 0.5, 0.5),
+    "cem.min_std": (0.01, 0.01, 0.01),
+    "cem.std_decay_steps": (100_000, 25_000, 25_000),
+    "cem.horizon_decay_steps": (100_000, 25_000, 25_000),
+}
+COLUMN = {"maze": 0, "kitchen": 1, "misaligned_kitchen": 1, "calvin": 2}
+ENV_FACTS = {  # appendix C.3
+    "maze": (4, 2, 2000, "skimo/Maze-v0", "maze"),
+    "kitchen": (30, 9, 280, "skimo/Kitchen-v0", "kitchen"),
+    "misaligned_kitchen": (30, 9, 280, "skimo/MisalignedKitchen-v0", "kitchen"),
+    "calvin": (21, 7, 360, "skimo/Calvin-v0", "calvin"),
+}
+
+
+def _get(d: dict, path: str):
+    for part in path.split("."):
+        d = d[part]
+    return d
+
+
+@pytest.mark.parametrize("name", list(COLUMN))
+def test_every_table2_value(name):
+    data = preset_to_dict(load_preset(name))
+    for path, values in TABLE2.items():
+        assert _get(data, path) == values[COLUMN[name]], (name, path)
+    obs, act, length, gym_id, dataset = ENV_FACTS[name]
+    env = data["env"]
+    assert (env["obs_dim"], env["action_dim"], env["episode_length"]) == (obs, act, length)
+    assert (env["gym_id"], env["dataset"]) == (gym_id, dataset)
+    assert len(env["tasks"]) == (1 if name == "maze" else 4)
+
+
+def test_kitchen_tasks_in_order():
+    assert load_preset("kitchen").env.tasks == ("microwave", "kettle", "bottom burner", "light switch")
+    assert load_preset("misaligned_kitchen").env.tasks == (
+        "microwave",
+        "light switch",
+        "slide cabinet",
+        "hinge cabinet",
+    )
+
+
+def test_paper_defaults_and_official_overlay():
+    paper = load_preset("maze")
+    off = load_preset("maze", ["official"])
+    assert (paper.model.state_encoder_layers, off.model.state_encoder_layers) == (5, 2)
+    assert (paper.model.obs_decoder_layers, off.model.obs_decoder_layers) == (5, 3)
+    assert (paper.cem.init_std, off.cem.init_std) == (1.0, 2.0)
+    assert (paper.cem.warm_start, off.cem.warm_start) == (False, True)
+    assert (paper.cem.action_selection, off.cem.action_selection) == ("gaussian", "elite")
+    assert (paper.cem.std_schedule, off.cem.std_schedule) == ("upper_bound", "lower_bound")
+    assert (paper.rl.reward_value_terms, off.rl.reward_value_terms) == ("paper", "official")
+    assert (paper.rl.actor_objective, off.rl.actor_objective) == ("imagined", "h0")
+    assert off.cem.std_decay_steps == off.cem.horizon_decay_steps == 1_000_000
+    assert off.overlays == ("official",)
+    k, ko = load_preset("kitchen"), load_preset("kitchen", ["official"])
+    assert (k.rl.planning_horizon, ko.rl.planning_horizon) == (3, 10)
+    assert (k.pretrain.num_skills, ko.pretrain.num_skills) == (3, 10)
+    assert ko.cem.std_decay_steps == 25_000  # per-preset part applies to maze only
+    assert load_preset("calvin", ["official"]).rl.planning_horizon == 1
+
+
+def test_every_field_has_a_description():
+    from skimo_cli.presets.schema import Preset
+
+    def walk(model, prefix=""):
+        for name, field in model.model_fields.items():
+            ann = field.annotation
+            if isinstance(ann, type) and hasattr(ann, "model_fields"):
+                walk(ann, f"{prefix}{name}.")
+            else:
+                assert field.description, f"{prefix}{name} has no description"
+
+    walk(Preset)
+
+
+def test_overlays_stack_in_order_and_set_applies_last():
+    p = load_preset("maze", ["debug"], ["rl.batch_size=7", "pretrain.lr=1e-4", "rl.use_cem=false"])
+    assert p.model.hidden_dim == 32 and p.env.episode_length == 300
+    assert p.rl.batch_size == 7 and p.pretrain.lr == pytest.approx(1e-4) and p.rl.use_cem is False
+    assert p.overlays == ("debug",)
+
+
+def test_frozen():
+    p = load_preset("maze")
+    with pytest.raises(Exception):
+        p.rl.batch_size = 3  # type: ignore[misc]
+
+
+def test_round_trip_through_dict():
+    for name in COLUMN:
+        p = load_preset(name, ["official"])
+        assert preset_from_dict(preset_to_dict(p)) == p
+
+
+@pytest.mark.parametrize(
+    ("sets", "needle"),
+    [
+        (["cem.num_elites=600"], "cem: num_elites (600) must be <= num_samples + num_policy_trajs (537)"),
+        (["cem.min_std=0.9"], "min_std (0.9) must be <= max_std (0.5)"),
+        (["rl.batch_size=-3"], "rl.batch_size: Input should be greater than 0 (got -3)"),
+        (["rl.gamma=1.5"], "rl.gamma: Input should be less than or equal to 1 (got 1.5)"),
+        (["rl.batchsize=3"], "rl.batchsize: unknown field"),
+        (["model.activation=gelu"], "model.activation: Input should be"),
+        (["rl.target_divergence=null"], "alpha_lr > 0 needs target_divergence"),
+        (["rl.env_steps_per_update=5"], "must be >= model.skill_horizon"),
+    ],
+)
+def test_bad_values_name_field_value_and_rule(sets, needle):
+    with pytest.raises(PresetError) as exc:
+        load_preset("maze", [], sets)
+    assert any(needle in line for line in exc.value.problems), exc.value.problems
+
+
+def test_all_problems_reported_at_once():
+    with pytest.raises(PresetError) as exc:
+        load_preset("maze", [], ["rl.batch_size=0", "rl.gamma=2", "cem.iterations=0"])
+    assert len(exc.value.problems) == 3
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (("nosuch",), "unknown preset 'nosuch'"),
+        (("debug",), "is an overlay"),
+        (("maze", ["kitchen"]), "is a base preset, not an overlay"),
+        (("maze", [], ["noequals"]), "expected KEY=VALUE"),
+        (("maze", [], ["rl.batch_size.x=1"]), "rl.batch_size is not a section"),
+    ],
+)
+def test_loader_errors(args, needle):
+    with pytest.raises(PresetError, match=needle.replace("(", r"\(").replace(")", r"\)")):
+        load_preset(*args)
+
+
+def test_validate_file(tmp_path: Path):
+    good = tmp_path / "mine.yaml"
+    data = yaml.safe_load((presets_dir() / "maze.yaml").read_text())
+    data["rl"]["batch_size"] = 64
+    good.write_text(yaml.safe_dump(data))
+    assert validate_preset_file(str(good)).rl.batch_size == 64
+    bad = tmp_path / "bad.yaml"
+    data["cem"]["num_elites"] = 10_000
+    data["model"]["hidden_dim"] = "wide"
+    bad.write_text(yaml.safe_dump(data))
+    with pytest.raises(PresetError) as exc:
+        validate_preset_file(str(bad))
+    assert len(exc.value.problems) == 2
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("model: [unclosed\n")
+    with pytest.raises(PresetError, match="invalid YAML"):
+        validate_preset_file(str(broken))
+    overlay = tmp_path / "ov.yaml"
+    overlay.write_text("overlay: true\ncem: {num_elites: 4000}\n")
+    with pytest.raises(PresetError) as exc:
+        validate_preset_file(str(overlay))
+    assert all("[on " in line for line in exc.value.problems)
+
+
+def test_shipped_files_all_validate():
+    listing = available_presets()
+    assert {e["name"] for e in listing["presets"]} == set(COLUMN)
+    assert {"debug", "official"} <= {e["name"] for e in listing["overlays"]}
+    for kind in ("presets", "overlays"):
+        for e in listing[kind]:
+            validate_preset_file(e["path"])
