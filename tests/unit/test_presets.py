@@ -220,3 +220,10 @@ def test_shipped_files_all_validate():
     for kind in ("presets", "overlays"):
         for e in listing[kind]:
             validate_preset_file(e["path"])
+
+
+def test_docs_presets_page_is_up_to_date():
+    from skimo_cli.presets.docgen import render
+
+    page = Path(__file__).resolve().parents[2] / "docs" / "presets.md"
+    assert page.read_text(encoding="utf-8") == render(), "run `make docs` to regenerate docs/presets.md"

@@ -1,0 +1,65 @@
+# Every target here is what CI or the README runs. `make help` lists them.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(VENV)/bin/pip
+SKIMO := $(VENV)/bin/skimo
+# The CPU build of torch (an unpinned torch pulls a multi-GB CUDA build).
+TORCH_SPEC ?= torch==2.13.0
+QUICK_DIR ?= quickstart
+
+.PHONY: help install system-deps quickstart test test-slow test-all lint format typecheck docs bench clean
+
+help:
+	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*##/\t/'
+
+system-deps: ## Debian packages for offscreen rendering (EGL on Mesa); skipped when present
+	@if ldconfig -p 2>/dev/null | grep -q 'libEGL_mesa.so'; then \
+		echo "system-deps: Mesa EGL present"; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null; \
+	else \
+		echo "system-deps: install Mesa EGL for offscreen rendering: sudo apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri"; \
+	fi
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+
+install: $(PY) system-deps ## Create .venv and install skimo with its dev tools
+	$(PIP) install -q "$(TORCH_SPEC)"
+	$(PIP) install -q -e '.[dev,hdf5]'
+
+quickstart: install ## Install, then build the Maze data here and show it (no download)
+	$(SKIMO) data fetch maze --source generate --episodes 300 --jobs 2 --data-dir $(QUICK_DIR)/data --force
+	$(SKIMO) data info maze --data-dir $(QUICK_DIR)/data
+	@echo "quickstart: dataset in $(QUICK_DIR)/data/maze (full set: skimo data fetch maze --jobs 2)"
+
+test: ## The default test suite (no slow tests); what CI runs
+	$(PY) -m pytest -m "not slow" -q
+
+test-slow: ## Only the slow tests
+	$(PY) -m pytest -m slow -q
+
+test-all: ## Every test
+	$(PY) -m pytest -q
+
+lint: ## ruff lint + format check
+	$(VENV)/bin/ruff check src tests benchmarks
+	$(VENV)/bin/ruff format --check src tests benchmarks
+
+format:
+	$(VENV)/bin/ruff format src tests benchmarks
+	$(VENV)/bin/ruff check --fix src tests benchmarks
+
+typecheck:
+	$(VENV)/bin/mypy
+
+docs: ## Regenerate docs/presets.md from the schema
+	$(PY) -m skimo_cli.presets.docgen > docs/presets.md
+
+bench: ## Benchmarks (print a table, write JSON under benchmarks/results/)
+	$(PY) benchmarks/maze.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache $(QUICK_DIR)
