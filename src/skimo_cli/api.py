@@ -134,7 +134,7 @@ def data_fetch(
         how = "file"
     elif source == "official" or (source is None and download_copy.is_file()):
         stage(f"downloading the official {env} data")
-        ds = official.fetch_official(env, root, force=force, progress=progress)
+        ds = official.fetch_official(env, root, force=force, progress=progress, timeout=15.0)
         how = "official"
     elif env == "maze":
         stage(f"generating {episodes} Maze trajectories (seed {seed}, {jobs} job(s))")

@@ -34,11 +34,19 @@ def test_presets_list_json():
     res = runner.invoke(app, ["presets", "list", "--json"])
     assert res.exit_code == 0
     data = json.loads(res.stdout)
-    assert [e["name"] for e in data["presets"]] == ["calvin", "kitchen", "maze", "misaligned_kitchen"]
+    assert [e["name"] for e in data["presets"]] == [
+        "calvin",
+        "kitchen",
+        "maze",
+        "misaligned_kitchen",
+    ]
 
 
 def test_presets_show_json_with_overlay_and_set():
-    res = runner.invoke(app, ["presets", "show", "maze", "--preset", "official", "--set", "rl.batch_size=64", "--json"])
+    res = runner.invoke(
+        app,
+        ["presets", "show", "maze", "--preset", "official", "--set", "rl.batch_size=64", "--json"],
+    )
     assert res.exit_code == 0, res.output
     data = json.loads(res.stdout)
     assert data["rl"]["batch_size"] == 64 and data["cem"]["init_std"] == 2.0
@@ -51,11 +59,17 @@ def test_presets_show_yaml():
 
 
 def test_invalid_preset_exits_2_one_line_per_problem():
-    res = runner.invoke(app, ["presets", "show", "maze", "--set", "rl.batch_size=0", "--set", "cem.num_elites=9999"])
+    res = runner.invoke(
+        app, ["presets", "show", "maze", "--set", "rl.batch_size=0", "--set", "cem.num_elites=9999"]
+    )
     assert res.exit_code == 2
     lines = [line for line in res.stderr.splitlines() if line.startswith("error:")]
     assert len(lines) == 2
-    assert "rl.batch_size" in res.stderr and "(got 0)" in res.stderr and "num_elites (9999)" in res.stderr
+    assert (
+        "rl.batch_size" in res.stderr
+        and "(got 0)" in res.stderr
+        and "num_elites (9999)" in res.stderr
+    )
 
 
 def test_validate(tmp_path):

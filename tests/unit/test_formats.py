@@ -19,7 +19,9 @@ def _trajs(n=3, d=4, a=2, seed=0):
         T = 5 + i
         done = np.zeros(T)
         done[-1] = 1
-        out.append({"obs": rng.normal(size=(T, d)), "actions": rng.uniform(-1, 1, (T, a)), "dones": done})
+        out.append(
+            {"obs": rng.normal(size=(T, d)), "actions": rng.uniform(-1, 1, (T, a)), "dones": done}
+        )
     return out
 
 
@@ -34,7 +36,9 @@ def test_round_trip(tmp_path):
     tr = back.trajectory(1)
     np.testing.assert_allclose(tr["obs"], _trajs()[1]["obs"].astype(np.float32))
     assert back.manifest["env"] == "maze" and back.manifest["num_trajectories"] == 3
-    assert back.manifest["obs_dim"] == 4 and back.manifest["format_version"] == formats.FORMAT_VERSION
+    assert (
+        back.manifest["obs_dim"] == 4 and back.manifest["format_version"] == formats.FORMAT_VERSION
+    )
     assert len(back.manifest["data_sha256"]) == 64
 
 
@@ -49,9 +53,15 @@ def test_by_name_under_data_root(tmp_path, monkeypatch):
 @pytest.mark.parametrize(
     ("bad", "needle"),
     [
-        ({"obs": np.zeros((3, 4)), "actions": np.zeros((2, 2)), "dones": np.zeros(3)}, "lengths differ"),
+        (
+            {"obs": np.zeros((3, 4)), "actions": np.zeros((2, 2)), "dones": np.zeros(3)},
+            "lengths differ",
+        ),
         ({"obs": np.zeros(3), "actions": np.zeros((3, 2)), "dones": np.zeros(3)}, "must be 2-D"),
-        ({"obs": np.zeros((3, 5)), "actions": np.zeros((3, 2)), "dones": np.zeros(3)}, "differ from the first"),
+        (
+            {"obs": np.zeros((3, 5)), "actions": np.zeros((3, 2)), "dones": np.zeros(3)},
+            "differ from the first",
+        ),
     ],
 )
 def test_wrong_shapes(bad, needle):

@@ -87,7 +87,12 @@ def test_every_table2_value(name):
 
 
 def test_kitchen_tasks_in_order():
-    assert load_preset("kitchen").env.tasks == ("microwave", "kettle", "bottom burner", "light switch")
+    assert load_preset("kitchen").env.tasks == (
+        "microwave",
+        "kettle",
+        "bottom burner",
+        "light switch",
+    )
     assert load_preset("misaligned_kitchen").env.tasks == (
         "microwave",
         "light switch",
@@ -139,7 +144,9 @@ def test_overlays_stack_in_order_and_set_applies_last():
 
 def test_frozen():
     p = load_preset("maze")
-    with pytest.raises(Exception):
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="frozen"):
         p.rl.batch_size = 3  # type: ignore[misc]
 
 
@@ -152,7 +159,10 @@ def test_round_trip_through_dict():
 @pytest.mark.parametrize(
     ("sets", "needle"),
     [
-        (["cem.num_elites=600"], "cem: num_elites (600) must be <= num_samples + num_policy_trajs (537)"),
+        (
+            ["cem.num_elites=600"],
+            "cem: num_elites (600) must be <= num_samples + num_policy_trajs (537)",
+        ),
         (["cem.min_std=0.9"], "min_std (0.9) must be <= max_std (0.5)"),
         (["rl.batch_size=-3"], "rl.batch_size: Input should be greater than 0 (got -3)"),
         (["rl.gamma=1.5"], "rl.gamma: Input should be less than or equal to 1 (got 1.5)"),
@@ -226,4 +236,6 @@ def test_docs_presets_page_is_up_to_date():
     from skimo_cli.presets.docgen import render
 
     page = Path(__file__).resolve().parents[2] / "docs" / "presets.md"
-    assert page.read_text(encoding="utf-8") == render(), "run `make docs` to regenerate docs/presets.md"
+    assert page.read_text(encoding="utf-8") == render(), (
+        "run `make docs` to regenerate docs/presets.md"
+    )

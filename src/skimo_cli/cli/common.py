@@ -60,7 +60,9 @@ def guarded(fn: F) -> F:
 
 
 @contextmanager
-def progress_bar(description: str, total: int | None, unit: str = "") -> Iterator[Callable[[int, int | None], None]]:
+def progress_bar(
+    description: str, total: int | None, unit: str = ""
+) -> Iterator[Callable[[int, int | None], None]]:
     """A rich progress bar on stderr; yields ``update(done, total)``. Static when not a TTY."""
     con = err_console()
     columns = [

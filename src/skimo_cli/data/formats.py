@@ -143,7 +143,9 @@ def length_summary(lengths: Sequence[int] | np.ndarray) -> dict[str, float]:
 def _validate(ds: Dataset, where: str) -> None:
     o, a, d, off = ds.observations, ds.actions, ds.dones, ds.offsets
     if o.ndim != 2 or a.ndim != 2 or d.ndim != 1 or off.ndim != 1:
-        raise DataError(f"{where}: arrays have the wrong rank (re-create it with `skimo data fetch`)")
+        raise DataError(
+            f"{where}: arrays have the wrong rank (re-create it with `skimo data fetch`)"
+        )
     if len(off) < 2 or off[0] != 0 or np.any(np.diff(off) <= 0) or off[-1] != len(o):
         raise DataError(f"{where}: trajectory offsets are inconsistent with {len(o)} rows")
     if not (len(o) == len(a) == len(d)):
@@ -152,9 +154,7 @@ def _validate(ds: Dataset, where: str) -> None:
         raise DataError(f"{where}: observations or actions contain NaN/inf")
 
 
-def save_dataset(
-    ds: Dataset, directory: str | os.PathLike[str], *, overwrite: bool = True
-) -> Path:
+def save_dataset(ds: Dataset, directory: str | os.PathLike[str], *, overwrite: bool = True) -> Path:
     """Write ``ds`` to ``directory`` atomically (built under a temp name, then renamed).
 
     The manifest gets counts, dimensions, length summary, format version and the sha256 of

@@ -35,7 +35,9 @@ def presets_dir() -> Path:
     repo = Path(__file__).resolve().parents[3] / "presets"
     if repo.is_dir():
         return repo
-    raise PresetError(f"shipped presets not found (looked in {packaged} and {repo}); reinstall skimo")
+    raise PresetError(
+        f"shipped presets not found (looked in {packaged} and {repo}); reinstall skimo"
+    )
 
 
 def available_presets() -> dict[str, list[dict[str, str]]]:
@@ -60,7 +62,9 @@ def _resolve(name_or_path: str) -> Path:
     p = presets_dir() / f"{s}.yaml"
     if not p.is_file():
         names = sorted(q.stem for q in presets_dir().glob("*.yaml"))
-        raise PresetError(f"unknown preset '{s}' (available: {', '.join(names)}; or pass a .yaml path)")
+        raise PresetError(
+            f"unknown preset '{s}' (available: {', '.join(names)}; or pass a .yaml path)"
+        )
     return p
 
 
@@ -76,7 +80,9 @@ def _read_yaml(path: Path) -> dict[str, Any]:
     if data is None:
         return {}
     if not isinstance(data, dict):
-        raise PresetError(f"{path}: a preset must be a mapping of sections, got {type(data).__name__}")
+        raise PresetError(
+            f"{path}: a preset must be a mapping of sections, got {type(data).__name__}"
+        )
     return data
 
 
@@ -168,7 +174,9 @@ def merged_dict(
     base_path = _resolve(name)
     data = _read_yaml(base_path)
     if data.get("overlay"):
-        raise PresetError(f"'{name}' is an overlay; give a base preset first, e.g. --preset maze --preset {name}")
+        raise PresetError(
+            f"'{name}' is an overlay; give a base preset first, e.g. --preset maze --preset {name}"
+        )
     data.pop("per_preset", None)
     base_name = str(data.get("name", base_path.stem))
     applied: list[str] = list(data.get("overlays", []) or [])

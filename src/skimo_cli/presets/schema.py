@@ -32,10 +32,15 @@ class EnvConfig(_Frozen):
         description="Name of the task-agnostic offline dataset under the data root "
         "(`skimo data fetch NAME`). Mis-aligned Kitchen shares Kitchen's data."
     )
-    obs_dim: int = Field(gt=0, description="Observation dimension (C.3: Maze 4, Kitchen 30, CALVIN 21).")
-    action_dim: int = Field(gt=0, description="Primitive action dimension (Maze 2, Kitchen 9, CALVIN 7).")
+    obs_dim: int = Field(
+        gt=0, description="Observation dimension (C.3: Maze 4, Kitchen 30, CALVIN 21)."
+    )
+    action_dim: int = Field(
+        gt=0, description="Primitive action dimension (Maze 2, Kitchen 9, CALVIN 7)."
+    )
     episode_length: int = Field(
-        gt=0, description="Maximum episode length in env steps (Maze 2000, Kitchen 280, CALVIN 360)."
+        gt=0,
+        description="Maximum episode length in env steps (Maze 2000, Kitchen 280, CALVIN 360).",
     )
     tasks: tuple[str, ...] = Field(
         min_length=1,
@@ -67,7 +72,9 @@ class ModelConfig(_Frozen):
     activation: Literal["elu", "relu", "silu", "tanh"] = Field(
         default="elu", description="Table 2 'Activation function'."
     )
-    hidden_dim: int = Field(gt=0, description="Table 2 'Hidden dimension' (Maze/Kitchen 128, CALVIN 256).")
+    hidden_dim: int = Field(
+        gt=0, description="Table 2 'Hidden dimension' (Maze/Kitchen 128, CALVIN 256)."
+    )
     state_embed_dim: int = Field(
         gt=0, description="Table 2 'State embedding dimension' d_h (Maze 128, Kitchen/CALVIN 256)."
     )
@@ -80,7 +87,9 @@ class ModelConfig(_Frozen):
         "the first state's embedding (Maze) or an LSTM over (action, embedding) pairs (Kitchen, CALVIN)."
     )
     skill_encoder_hidden_dim: int = Field(
-        default=128, gt=0, description="Table 2 'Skill encoder hidden dimension' (LSTM units / MLP width)."
+        default=128,
+        gt=0,
+        description="Table 2 'Skill encoder hidden dimension' (LSTM units / MLP width).",
     )
     state_encoder_layers: int = Field(
         default=5,
@@ -103,10 +112,16 @@ class ModelConfig(_Frozen):
         "of the paper's Eq. 5 is specified for.",
     )
     mean_bound: float = Field(
-        default=5.0, gt=0, description="Pre-tanh Gaussian means are bounded as b*tanh(m/b) (algorithm.md §1.1)."
+        default=5.0,
+        gt=0,
+        description="Pre-tanh Gaussian means are bounded as b*tanh(m/b) (algorithm.md §1.1).",
     )
-    log_std_min: float = Field(default=-10.0, description="Lower clamp of the Gaussian heads' log-std.")
-    log_std_max: float = Field(default=2.0, description="Upper clamp of the Gaussian heads' log-std.")
+    log_std_min: float = Field(
+        default=-10.0, description="Lower clamp of the Gaussian heads' log-std."
+    )
+    log_std_max: float = Field(
+        default=2.0, description="Upper clamp of the Gaussian heads' log-std."
+    )
     kl_samples: int = Field(
         default=100,
         ge=1,
@@ -148,7 +163,9 @@ class PretrainConfig(_Frozen):
         "code: equals its planning horizon, 10 for Kitchen.",
     )
     lr: float = Field(
-        default=1e-3, gt=0, description="Table 2 'Model-Actor joint learning rate' lambda_[theta,psi]."
+        default=1e-3,
+        gt=0,
+        description="Table 2 'Model-Actor joint learning rate' lambda_[theta,psi].",
     )
     separate_lr: float = Field(
         default=1e-3,
@@ -158,34 +175,59 @@ class PretrainConfig(_Frozen):
     encoder_kl_coef: float = Field(
         default=1e-4, ge=0, description="Table 2 'Encoder KL regularization (beta)'."
     )
-    recon_coef: float = Field(default=1.0, ge=0, description="Table 2 'Reconstruction loss coefficient (lambda_O)'.")
+    recon_coef: float = Field(
+        default=1.0, ge=0, description="Table 2 'Reconstruction loss coefficient (lambda_O)'."
+    )
     consistency_coef: float = Field(
         default=2.0, ge=0, description="Table 2 'Consistency loss coefficient (lambda_L)'."
     )
-    bc_coef: float = Field(default=2.0, ge=0, description="Table 2 'Low-level actor loss coefficient (lambda_BC)'.")
+    bc_coef: float = Field(
+        default=2.0, ge=0, description="Table 2 'Low-level actor loss coefficient (lambda_BC)'."
+    )
     rho: float = Field(default=0.5, gt=0, le=1, description="Table 2 'Planning discount (rho)'.")
-    prior_coef: float = Field(default=1.0, ge=0, description="Table 2 'Skill prior loss coefficient (lambda_SP)'.")
+    prior_coef: float = Field(
+        default=1.0, ge=0, description="Table 2 'Skill prior loss coefficient (lambda_SP)'."
+    )
     joint_training: bool = Field(
         default=True,
         description="Jointly train skills and skill dynamics with one optimiser, the consistency "
         "loss shaping the skills (SkiMo). false: 'SkiMo w/o joint training' (Table 1): skills "
         "enter the dynamics detached, three optimisers (algorithm.md §2.4).",
     )
-    grad_clip: float = Field(default=100.0, gt=0, description="Global grad-norm clip (official code; not in Table 2).")
-    adam_eps: float = Field(default=1e-7, gt=0, description="Adam epsilon (official code; not in Table 2).")
-    target_update_freq: int = Field(default=2, gt=0, description="Target network update every this many updates.")
-    target_tau: float = Field(default=0.01, gt=0, le=1, description="Target update tau: target <- (1-tau) target + tau online.")
+    grad_clip: float = Field(
+        default=100.0, gt=0, description="Global grad-norm clip (official code; not in Table 2)."
+    )
+    adam_eps: float = Field(
+        default=1e-7, gt=0, description="Adam epsilon (official code; not in Table 2)."
+    )
+    target_update_freq: int = Field(
+        default=2, gt=0, description="Target network update every this many updates."
+    )
+    target_tau: float = Field(
+        default=0.01,
+        gt=0,
+        le=1,
+        description="Target update tau: target <- (1-tau) target + tau online.",
+    )
     val_fraction: float = Field(
         default=0.01,
         ge=0,
         lt=0.5,
         description="Last fraction of trajectories (file order, not shuffled) held out for validation (algorithm.md §6.2).",
     )
-    log_every: int = Field(default=100, gt=0, description="Pre-training steps between metrics.jsonl lines.")
-    val_every: int = Field(default=500, gt=0, description="Pre-training steps between validation passes.")
-    checkpoint_every: int = Field(default=5000, gt=0, description="Pre-training steps between checkpoints.")
+    log_every: int = Field(
+        default=100, gt=0, description="Pre-training steps between metrics.jsonl lines."
+    )
+    val_every: int = Field(
+        default=500, gt=0, description="Pre-training steps between validation passes."
+    )
+    checkpoint_every: int = Field(
+        default=5000, gt=0, description="Pre-training steps between checkpoints."
+    )
     log_windows: int = Field(
-        default=4, ge=0, description="Validation windows whose real vs imagined states are logged to MCAP."
+        default=4,
+        ge=0,
+        description="Validation windows whose real vs imagined states are logged to MCAP.",
     )
 
 
@@ -195,12 +237,19 @@ class RLConfig(_Frozen):
     model_lr: float = Field(default=1e-3, gt=0, description="Table 2 'Model learning rate'.")
     actor_lr: float = Field(default=1e-3, gt=0, description="Table 2 'Actor learning rate'.")
     planning_horizon: int = Field(
-        gt=0, le=100, description="Table 2 'Planning horizon (N)' in skills (Maze 10, Kitchen 3, CALVIN 1). Official Kitchen: 10."
+        gt=0,
+        le=100,
+        description="Table 2 'Planning horizon (N)' in skills (Maze 10, Kitchen 3, CALVIN 1). Official Kitchen: 10.",
     )
-    batch_size: int = Field(gt=0, description="Table 2 'Batch size' (Maze 128, Kitchen/CALVIN 256).")
-    minibatches_per_update: int = Field(default=10, gt=0, description="Table 2 '# Training mini-batches per update'.")
+    batch_size: int = Field(
+        gt=0, description="Table 2 'Batch size' (Maze 128, Kitchen/CALVIN 256)."
+    )
+    minibatches_per_update: int = Field(
+        default=10, gt=0, description="Table 2 '# Training mini-batches per update'."
+    )
     alpha: float = Field(
-        ge=0, description="Table 2 'Prior divergence coefficient (alpha)': initial (Maze) or fixed value."
+        ge=0,
+        description="Table 2 'Prior divergence coefficient (alpha)': initial (Maze) or fixed value.",
     )
     alpha_lr: float = Field(
         ge=0, description="Table 2 'Alpha learning rate'; 0 keeps alpha fixed (Kitchen, CALVIN)."
@@ -210,20 +259,37 @@ class RLConfig(_Frozen):
         gt=0,
         description="Table 2 'Target divergence' for alpha auto-tuning (Maze 3; N/A elsewhere).",
     )
-    warmup_steps: int = Field(ge=0, description="Table 2 '# Warm up step': env steps with prior skills before updates.")
-    env_steps_per_update: int = Field(default=500, gt=0, description="Table 2 '# Environment step per update'.")
+    warmup_steps: int = Field(
+        ge=0, description="Table 2 '# Warm up step': env steps with prior skills before updates."
+    )
+    env_steps_per_update: int = Field(
+        default=500, gt=0, description="Table 2 '# Environment step per update'."
+    )
     buffer_size: int = Field(
         default=1_000_000,
         gt=0,
         description="Table 2 'Replay buffer size' in high-level transitions. Official: counted in episodes.",
     )
-    target_update_freq: int = Field(default=2, gt=0, description="Table 2 'Target update frequency'.")
+    target_update_freq: int = Field(
+        default=2, gt=0, description="Table 2 'Target update frequency'."
+    )
     target_tau: float = Field(default=0.01, gt=0, le=1, description="Table 2 'Target update tau'.")
     gamma: float = Field(default=0.99, gt=0, le=1, description="Table 2 'Discount factor (gamma)'.")
-    rho: float = Field(default=0.5, gt=0, le=1, description="Table 2 'Planning discount (rho)' in the model/actor losses.")
-    consistency_coef: float = Field(default=2.0, ge=0, description="Consistency coefficient lambda_L of Eq. 6.")
-    reward_coef: float = Field(default=0.5, ge=0, description="Table 2 'Reward loss coefficient (lambda_R)'.")
-    value_coef: float = Field(default=0.1, ge=0, description="Table 2 'Value loss coefficient (lambda_Q)'.")
+    rho: float = Field(
+        default=0.5,
+        gt=0,
+        le=1,
+        description="Table 2 'Planning discount (rho)' in the model/actor losses.",
+    )
+    consistency_coef: float = Field(
+        default=2.0, ge=0, description="Consistency coefficient lambda_L of Eq. 6."
+    )
+    reward_coef: float = Field(
+        default=0.5, ge=0, description="Table 2 'Reward loss coefficient (lambda_R)'."
+    )
+    value_coef: float = Field(
+        default=0.1, ge=0, description="Table 2 'Value loss coefficient (lambda_Q)'."
+    )
     reward_value_terms: Literal["paper", "official"] = Field(
         default="paper",
         description="Eq. 6 reward/value terms. 'paper': rho-weighted rollout terms with lambda_R, "
@@ -243,16 +309,26 @@ class RLConfig(_Frozen):
     freeze_model: bool = Field(
         default=False, description="Freeze E and D during downstream RL (appendix A.3 ablation)."
     )
-    use_cem: bool = Field(default=True, description="Plan with CEM (false: 'SkiMo w/o CEM', act with the policy).")
+    use_cem: bool = Field(
+        default=True, description="Plan with CEM (false: 'SkiMo w/o CEM', act with the policy)."
+    )
     warmup_update_burst: bool = Field(
         default=False,
         description="At the first update after warm-up, do warmup_steps*minibatches/env_steps_per_update "
         "extra mini-batches. Paper: no. Official code: yes (algorithm.md §5).",
     )
-    total_steps: int = Field(default=2_000_000, gt=0, description="Downstream env steps (appendix C.1: 2M).")
-    eval_every: int = Field(default=5000, gt=0, description="Env steps between evaluation episodes.")
-    eval_episodes: int = Field(default=1, gt=0, description="Episodes per periodic evaluation (official: 1).")
-    checkpoint_every: int = Field(default=50_000, gt=0, description="Env steps between checkpoints.")
+    total_steps: int = Field(
+        default=2_000_000, gt=0, description="Downstream env steps (appendix C.1: 2M)."
+    )
+    eval_every: int = Field(
+        default=5000, gt=0, description="Env steps between evaluation episodes."
+    )
+    eval_episodes: int = Field(
+        default=1, gt=0, description="Episodes per periodic evaluation (official: 1)."
+    )
+    checkpoint_every: int = Field(
+        default=50_000, gt=0, description="Env steps between checkpoints."
+    )
 
     @model_validator(mode="after")
     def _check(self) -> RLConfig:
@@ -265,17 +341,26 @@ class CEMConfig(_Frozen):
     """CEM planning in skill space (Table 2 'CEM'; Algorithm 2; algorithm.md §4)."""
 
     iterations: int = Field(default=6, gt=0, description="Table 2 'CEM iteration (N_CEM)'.")
-    num_samples: int = Field(default=512, gt=0, description="Table 2 '# Sampled trajectories (N_sampled)'.")
-    num_policy_trajs: int = Field(default=25, ge=0, description="Table 2 '# Policy trajectories (N_pi)'.")
+    num_samples: int = Field(
+        default=512, gt=0, description="Table 2 '# Sampled trajectories (N_sampled)'."
+    )
+    num_policy_trajs: int = Field(
+        default=25, ge=0, description="Table 2 '# Policy trajectories (N_pi)'."
+    )
     num_elites: int = Field(default=64, gt=0, description="Table 2 '# Elites (k)'.")
     momentum: float = Field(
         default=0.1, ge=0, lt=1, description="Table 2 'CEM momentum': weight on the old mean."
     )
     temperature: float = Field(default=0.5, gt=0, description="Table 2 'CEM temperature'.")
-    max_std: float = Field(default=0.5, gt=0, description="Table 2 'Maximum std' (start of the std schedule).")
-    min_std: float = Field(default=0.01, gt=0, description="Table 2 'Minimum std' (end of the std schedule).")
+    max_std: float = Field(
+        default=0.5, gt=0, description="Table 2 'Maximum std' (start of the std schedule)."
+    )
+    min_std: float = Field(
+        default=0.01, gt=0, description="Table 2 'Minimum std' (end of the std schedule)."
+    )
     std_decay_steps: int = Field(
-        gt=0, description="Table 2 'Std decay step' (Maze 100,000, Kitchen/CALVIN 25,000). Official Maze: 1,000,000."
+        gt=0,
+        description="Table 2 'Std decay step' (Maze 100,000, Kitchen/CALVIN 25,000). Official Maze: 1,000,000.",
     )
     horizon_decay_steps: int = Field(
         gt=0,
@@ -289,10 +374,14 @@ class CEMConfig(_Frozen):
         "(official code): sigma in [schedule, std_clamp_max] (algorithm.md §8 #11).",
     )
     std_clamp_max: float = Field(
-        default=2.0, gt=0, description="Upper clamp of sigma with std_schedule 'lower_bound' (official: 2)."
+        default=2.0,
+        gt=0,
+        description="Upper clamp of sigma with std_schedule 'lower_bound' (official: 2).",
     )
     init_std: float = Field(
-        default=1.0, gt=0, description="Initial sigma^0. Paper (Algorithm 2 line 1): 1. Official code: 2."
+        default=1.0,
+        gt=0,
+        description="Initial sigma^0. Paper (Algorithm 2 line 1): 1. Official code: 2.",
     )
     warm_start: bool = Field(
         default=False,
@@ -305,7 +394,10 @@ class CEMConfig(_Frozen):
         "(official code): first skill of one elite drawn by its softmax weight, plus sigma noise in training.",
     )
     clamp: float = Field(
-        default=0.999, gt=0, le=1, description="Sampled skills are clamped to +-this (skills live in (-1, 1))."
+        default=0.999,
+        gt=0,
+        le=1,
+        description="Sampled skills are clamped to +-this (skills live in (-1, 1)).",
     )
 
     @model_validator(mode="after")
@@ -328,8 +420,12 @@ class EvalConfig(_Frozen):
     """`skimo eval` defaults."""
 
     episodes: int = Field(default=10, gt=0, description="Evaluation episodes.")
-    render_size: int = Field(default=256, ge=16, le=2048, description="Offscreen frame width and height in pixels.")
-    video_fps: int = Field(default=30, gt=0, le=240, description="Frames per second of evaluation videos.")
+    render_size: int = Field(
+        default=256, ge=16, le=2048, description="Offscreen frame width and height in pixels."
+    )
+    video_fps: int = Field(
+        default=30, gt=0, le=240, description="Frames per second of evaluation videos."
+    )
 
 
 class Preset(_Frozen):
@@ -337,8 +433,12 @@ class Preset(_Frozen):
 
     name: str = Field(description="Preset name (the base preset file).")
     description: str = Field(default="", description="One line on what the preset is for.")
-    overlays: tuple[str, ...] = Field(default=(), description="Overlays applied on top of the base, in order.")
-    seed: int = Field(default=0, ge=0, description="Random seed (every command's --seed overrides it).")
+    overlays: tuple[str, ...] = Field(
+        default=(), description="Overlays applied on top of the base, in order."
+    )
+    seed: int = Field(
+        default=0, ge=0, description="Random seed (every command's --seed overrides it)."
+    )
     env: EnvConfig
     model: ModelConfig
     pretrain: PretrainConfig

@@ -10,7 +10,10 @@ from rich.table import Table
 from skimo_cli import api
 from skimo_cli.cli.common import err_console, guarded, out_console, print_json, progress_bar
 
-app = typer.Typer(help="Fetch, import, generate and inspect the offline task-agnostic datasets.", no_args_is_help=True)
+app = typer.Typer(
+    help="Fetch, import, generate and inspect the offline task-agnostic datasets.",
+    no_args_is_help=True,
+)
 
 DATA_DIR_HELP = "Data root (default: $SKIMO_DATA_DIR, else ~/.cache/skimo/data)."
 
@@ -37,14 +40,22 @@ def fetch(
         "(Maze). Default: convert an already downloaded official copy if present, else generate.",
     ),
     from_file: str | None = typer.Option(
-        None, "--from", help="Import a local copy of the official gzip-pickle file instead of downloading."
+        None,
+        "--from",
+        help="Import a local copy of the official gzip-pickle file instead of downloading.",
     ),
-    episodes: int = typer.Option(3046, "--episodes", help="Trajectories to generate (generate only; the paper's Maze set has 3,046)."),
+    episodes: int = typer.Option(
+        3046,
+        "--episodes",
+        help="Trajectories to generate (generate only; the paper's Maze set has 3,046).",
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed of the generator (same seed, same data)."),
     jobs: int = typer.Option(1, "--jobs", "-j", help="Worker processes for generation."),
     data_dir: str | None = typer.Option(None, "--data-dir", help=DATA_DIR_HELP),
     force: bool = typer.Option(False, "--force", help="Replace an existing dataset."),
-    json_: bool = typer.Option(False, "--json", help="Print the resulting dataset summary as JSON."),
+    json_: bool = typer.Option(
+        False, "--json", help="Print the resulting dataset summary as JSON."
+    ),
 ) -> None:
     """Create a dataset under the data root in skimo's own (pickle-free) format."""
     con = err_console()
@@ -77,7 +88,9 @@ def fetch(
 @app.command("info")
 @guarded
 def info(
-    dataset: str = typer.Argument(..., help="A dataset name under the data root (maze, kitchen, calvin) or a path."),
+    dataset: str = typer.Argument(
+        ..., help="A dataset name under the data root (maze, kitchen, calvin) or a path."
+    ),
     data_dir: str | None = typer.Option(None, "--data-dir", help=DATA_DIR_HELP),
     json_: bool = typer.Option(False, "--json", help="Print JSON."),
 ) -> None:
@@ -99,7 +112,10 @@ def _render_summary(s: dict) -> None:
     rows = [
         ("path", s["path"]),
         ("env", str(s.get("env"))),
-        ("source", ", ".join(f"{k}={v}" for k, v in src.items()) if isinstance(src, dict) else str(src)),
+        (
+            "source",
+            ", ".join(f"{k}={v}" for k, v in src.items()) if isinstance(src, dict) else str(src),
+        ),
         ("trajectories", f"{s['num_trajectories']:,}"),
         ("steps", f"{s['num_steps']:,}"),
         ("obs / action dim", f"{s['obs_dim']} / {s['action_dim']}"),
@@ -111,7 +127,12 @@ def _render_summary(s: dict) -> None:
     ]
     if "maze_coverage" in s:
         cov = s["maze_coverage"]
-        rows.append(("maze cells visited", f"{cov['cells_visited']} of {cov['free_cells']} free ({100 * cov['fraction']:.1f}%)"))
+        rows.append(
+            (
+                "maze cells visited",
+                f"{cov['cells_visited']} of {cov['free_cells']} free ({100 * cov['fraction']:.1f}%)",
+            )
+        )
     rows.append(("sha256", str(s.get("data_sha256"))))
     for k, v in rows:
         table.add_row(k, v)

@@ -10,12 +10,17 @@ from rich.table import Table
 from skimo_cli import api
 from skimo_cli.cli.common import guarded, out_console, print_json
 
-app = typer.Typer(help="List, show and validate presets (Table 2 of the paper, one per environment).", no_args_is_help=True)
+app = typer.Typer(
+    help="List, show and validate presets (Table 2 of the paper, one per environment).",
+    no_args_is_help=True,
+)
 
 
 @app.command("list")
 @guarded
-def list_(json_: bool = typer.Option(False, "--json", help="Print JSON instead of a table.")) -> None:
+def list_(
+    json_: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+) -> None:
     """List the shipped base presets and overlays."""
     data = api.presets_list()
     if json_:
@@ -35,9 +40,15 @@ def list_(json_: bool = typer.Option(False, "--json", help="Print JSON instead o
 @app.command("show")
 @guarded
 def show(
-    name: str = typer.Argument(..., help="Base preset name (maze, kitchen, misaligned_kitchen, calvin) or a YAML path."),
-    preset: list[str] = typer.Option([], "--preset", "-p", help="Overlay to stack on top, in order (repeatable)."),
-    set_: list[str] = typer.Option([], "--set", "-s", help="Override one field: a.b=value (repeatable)."),
+    name: str = typer.Argument(
+        ..., help="Base preset name (maze, kitchen, misaligned_kitchen, calvin) or a YAML path."
+    ),
+    preset: list[str] = typer.Option(
+        [], "--preset", "-p", help="Overlay to stack on top, in order (repeatable)."
+    ),
+    set_: list[str] = typer.Option(
+        [], "--set", "-s", help="Override one field: a.b=value (repeatable)."
+    ),
     json_: bool = typer.Option(False, "--json", help="Print the resolved preset as JSON."),
 ) -> None:
     """Print the fully resolved preset (base + overlays + --set)."""
@@ -45,14 +56,20 @@ def show(
     if json_:
         print_json(data)
         return
-    out_console().print(Syntax(yaml.safe_dump(data, sort_keys=False), "yaml", background_color="default"))
+    out_console().print(
+        Syntax(yaml.safe_dump(data, sort_keys=False), "yaml", background_color="default")
+    )
 
 
 @app.command("validate")
 @guarded
 def validate(
-    file: str = typer.Argument(..., help="A preset YAML file (a base preset, or an overlay with 'overlay: true')."),
-    json_: bool = typer.Option(False, "--json", help="Print the resolved preset as JSON when valid."),
+    file: str = typer.Argument(
+        ..., help="A preset YAML file (a base preset, or an overlay with 'overlay: true')."
+    ),
+    json_: bool = typer.Option(
+        False, "--json", help="Print the resolved preset as JSON when valid."
+    ),
 ) -> None:
     """Validate a preset file: one line per problem (field path, value, rule); exit code 2 if invalid."""
     data = api.presets_validate(file)
