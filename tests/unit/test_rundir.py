@@ -14,10 +14,14 @@ from skimo_cli.runlog.rundir import CONFIG, MANIFEST, create_run_dir
 def test_run_dir_contents(tmp_path):
     preset = load_preset("maze", ["debug"], ["seed=3"])
     now = dt.datetime(2026, 1, 2, 3, 4, 5, tzinfo=dt.timezone.utc)
-    run = create_run_dir(tmp_path, preset, "pretrain", seed=3, device="cpu", argv=["skimo", "pretrain"], now=now)
+    run = create_run_dir(
+        tmp_path, preset, "pretrain", seed=3, device="cpu", argv=["skimo", "pretrain"], now=now
+    )
     assert run == tmp_path / "maze" / "20260102-030405-pretrain"
     manifest = json.loads((run / MANIFEST).read_text())
-    assert manifest["command"] == "pretrain" and manifest["seed"] == 3 and manifest["device"] == "cpu"
+    assert (
+        manifest["command"] == "pretrain" and manifest["seed"] == 3 and manifest["device"] == "cpu"
+    )
     assert manifest["argv"] == ["skimo", "pretrain"] and manifest["overlays"] == ["debug"]
     assert manifest["versions"]["torch"] and manifest["versions"]["skimo"]
     assert "git" in manifest

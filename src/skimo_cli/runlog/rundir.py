@@ -117,7 +117,11 @@ def create_run_dir(
         "started_at": now.isoformat(timespec="seconds"),
         "versions": package_versions(),
         "git": git_revision(),
-        "host": {"hostname": socket.gethostname(), "platform": platform.platform(), "cpus": os.cpu_count()},
+        "host": {
+            "hostname": socket.gethostname(),
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+        },
         **(extra or {}),
     }
     atomic_write_text(run / CONFIG, yaml.safe_dump(config, sort_keys=False))
