@@ -102,6 +102,19 @@ def info(
     _render_summary(summary)
 
 
+def _source_line(src: object) -> str:
+    if not isinstance(src, dict):
+        return str(src)
+    kind = src.get("kind", "?")
+    if kind == "generate":
+        frac = src.get("reached_goal_fraction")
+        reached = f", {100 * frac:.1f}% reached their goal" if isinstance(frac, float) else ""
+        return f"generated here (seed {src.get('seed')}, {src.get('episodes_requested')} requested{reached})"
+    where = src.get("url") or src.get("file") or ""
+    digest = str(src.get("sha256") or "")[:12]
+    return f"{kind} {where}" + (f" (sha256 {digest}…)" if digest else "")
+
+
 def _render_summary(s: dict) -> None:
     con = out_console()
     table = Table(title=f"dataset {s['name']}", title_justify="left", show_header=False)
