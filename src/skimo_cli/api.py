@@ -155,3 +155,121 @@ def data_fetch(
     summary["status"] = "created"
     summary["how"] = how
     return summary
+
+
+# ----------------------------------------------------------------------------- pretrain
+def _resolve_preset(presets: list[str], sets: list[str]) -> Any:
+    from skimo_cli.presets import load_preset
+
+    if not presets:
+        raise UsageError("give a preset: --preset maze (then overlays: --preset debug ...)")
+    return load_preset(presets[0], presets[1:], sets)
+
+
+def pretrain(
+    *,
+    presets: list[str],
+    sets: list[str],
+    steps: int | None = None,
+    seed: int | None = None,
+    device: str = "auto",
+    data_dir: str | None = None,
+    runs_dir: str | None = None,
+    resume: str | None = None,
+    argv: list[str] | None = None,
+    hooks: Any = None,
+    on_start: Callable[[Path, Any], None] | None = None,
+) -> dict[str, Any]:
+    """Pre-train skills, skill prior and skill dynamics (Algorithm 1) into a run directory.
+
+    Fresh: ``presets[0]`` is the base preset, the rest overlays; ``--seed``/``--steps`` become
+    ``seed``/``pretrain.steps`` of the resolved preset. ``resume``: continue the run in that
+    directory exactly; presets given alongside must resolve to the run's own preset.
+    """
+    import shutil
+
+    import yaml
+
+    from skimo_cli.data.formats import load_dataset
+    from skimo_cli.engine.checkpoint import diff_presets
+    from skimo_cli.engine.device import resolve_device
+    from skimo_cli.engine.loops.pretrain import PretrainRun
+    from skimo_cli.errors import CheckpointError
+    from skimo_cli.paths import runs_root
+    from skimo_cli.presets import preset_from_dict, preset_to_dict
+    from skimo_cli.runlog.rundir import CONFIG, create_run_dir, read_manifest
+
+    if steps is not None and steps <= 0:
+        raise UsageError(f"--steps must be positive (got {steps})")
+    if seed is not None and seed < 0:
+        raise UsageError(f"--seed must be >= 0 (got {seed})")
+    dev = resolve_device(device)
+    if resume is not None:
+        run = Path(resume).expanduser()
+        if not (run / CONFIG).is_file():
+            raise CheckpointError(
+                f"{run} is not a run directory (no {CONFIG}); give the folder `skimo pretrain` created"
+            )
+        preset = preset_from_dict(
+            yaml.safe_load((run / CONFIG).read_text(encoding="utf-8")), source=str(run / CONFIG)
+        )
+        if presets or sets:
+            asked = _resolve_preset(presets, sets) if presets else None
+            if asked is not None:
+                diffs = [
+                    d
+                    for d in diff_presets(preset_to_dict(asked), preset_to_dict(preset))
+                    if not d.startswith(("pretrain.steps", "overlays"))
+                ]
+                if diffs:
+                    raise CheckpointError(
+                        f"preset mismatch on resume of {run}: "
+                        + "; ".join(diffs[:5])
+                        + (" ..." if len(diffs) > 5 else "")
+                        + " (drop --preset/--set to use the run's own)"
+                    )
+        if seed is not None and seed != preset.seed:
+            raise CheckpointError(
+                f"--seed {seed} differs from the run's seed {preset.seed}; drop --seed to resume"
+            )
+        manifest = read_manifest(run)
+        total = steps or preset.pretrain.steps
+        ds = load_dataset(preset.env.dataset, data_dir)
+        job = PretrainRun(preset, ds, run, device=dev, seed=preset.seed, resume=True)
+        from skimo_cli.fsutil import atomic_write_json
+
+        manifest.setdefault("resumes", []).append(
+            {"at_step": job.step, "argv": argv or [], "total_steps": total}
+        )
+        atomic_write_json(run / "manifest.json", manifest)
+    else:
+        extra_sets = list(sets)
+        if seed is not None:
+            extra_sets.append(f"seed={seed}")
+        if steps is not None:
+            extra_sets.append(f"pretrain.steps={steps}")
+        preset = _resolve_preset(presets, extra_sets)
+        total = preset.pretrain.steps
+        ds = load_dataset(preset.env.dataset, data_dir)  # fail before creating anything
+        from skimo_cli.engine.loops.pretrain import check_dataset
+
+        check_dataset(preset, ds)
+        run = create_run_dir(
+            runs_root(runs_dir), preset, "pretrain", seed=preset.seed, device=str(dev), argv=argv,
+            extra={"dataset": {"name": preset.env.dataset, "sha256": ds.manifest.get("data_sha256")}},
+        )  # fmt: skip
+        try:
+            job = PretrainRun(preset, ds, run, device=dev, seed=preset.seed)
+        except BaseException:
+            shutil.rmtree(run, ignore_errors=True)  # nothing was trained: leave nothing behind
+            raise
+    if on_start is not None:
+        on_start(run, job)
+    summary = job.run_until(total, hooks)
+    summary["run"] = str(run)
+    summary["preset"] = preset.name
+    summary["device"] = str(dev)
+    summary["mcap"] = sorted(str(p) for p in (run / "logs").glob("*.mcap"))
+    png = run / "plots" / "real_vs_imagined.png"
+    summary["plot"] = str(png) if png.exists() else None
+    return summary

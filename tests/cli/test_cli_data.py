@@ -36,7 +36,21 @@ def _official_file(path, obs_dim=4, act_dim=2, n=3):
 
 def test_generate_then_info(tmp_path):
     root = tmp_path / "d"
-    res = runner.invoke(app, ["data", "fetch", "maze", "--episodes", "12", "--seed", "3", "--data-dir", str(root), "--json"])
+    res = runner.invoke(
+        app,
+        [
+            "data",
+            "fetch",
+            "maze",
+            "--episodes",
+            "12",
+            "--seed",
+            "3",
+            "--data-dir",
+            str(root),
+            "--json",
+        ],
+    )
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout)
     assert out["status"] == "created" and out["how"] == "generate" and out["num_trajectories"] == 12
@@ -45,10 +59,27 @@ def test_generate_then_info(tmp_path):
     info = runner.invoke(app, ["data", "info", "maze", "--data-dir", str(root), "--json"])
     assert info.exit_code == 0 and json.loads(info.stdout)["data_sha256"] == out["data_sha256"]
     # the same seed gives the same bytes
-    again = runner.invoke(app, ["data", "fetch", "maze", "--episodes", "12", "--seed", "3", "--data-dir", str(root), "--force", "--json"])
+    again = runner.invoke(
+        app,
+        [
+            "data",
+            "fetch",
+            "maze",
+            "--episodes",
+            "12",
+            "--seed",
+            "3",
+            "--data-dir",
+            str(root),
+            "--force",
+            "--json",
+        ],
+    )
     assert json.loads(again.stdout)["data_sha256"] == out["data_sha256"]
     # without --force an existing dataset is kept and reported
-    keep = runner.invoke(app, ["data", "fetch", "maze", "--episodes", "5", "--data-dir", str(root), "--json"])
+    keep = runner.invoke(
+        app, ["data", "fetch", "maze", "--episodes", "5", "--data-dir", str(root), "--json"]
+    )
     assert keep.exit_code == 0 and json.loads(keep.stdout)["status"] == "exists"
     human = runner.invoke(app, ["data", "info", "maze", "--data-dir", str(root)])
     assert human.exit_code == 0 and "maze cells visited" in human.stdout
@@ -56,16 +87,25 @@ def test_generate_then_info(tmp_path):
 
 def test_import_official_file(tmp_path):
     f = _official_file(tmp_path / "maze.gz")
-    res = runner.invoke(app, ["data", "fetch", "maze", "--from", str(f), "--data-dir", str(tmp_path / "d"), "--json"])
+    res = runner.invoke(
+        app,
+        ["data", "fetch", "maze", "--from", str(f), "--data-dir", str(tmp_path / "d"), "--json"],
+    )
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout)
-    assert out["how"] == "file" and out["num_trajectories"] == 3 and out["num_steps"] == 120 + 121 + 122
+    assert (
+        out["how"] == "file"
+        and out["num_trajectories"] == 3
+        and out["num_steps"] == 120 + 121 + 122
+    )
     assert out["source"]["kind"] == "file" and len(out["source"]["sha256"]) == 64
 
 
 def test_import_wrong_dimension_is_exit_3(tmp_path):
     f = _official_file(tmp_path / "kitchen.gz", obs_dim=30, act_dim=9)
-    res = runner.invoke(app, ["data", "fetch", "maze", "--from", str(f), "--data-dir", str(tmp_path / "d")])
+    res = runner.invoke(
+        app, ["data", "fetch", "maze", "--from", str(f), "--data-dir", str(tmp_path / "d")]
+    )
     assert res.exit_code == 3 and "maze data needs 4" in res.stderr
     assert not (tmp_path / "d" / "maze").exists()
 
@@ -78,21 +118,27 @@ def test_import_malicious_pickle_refused(tmp_path):
     f = tmp_path / "evil.gz"
     with gzip.open(f, "wb") as fh:
         pickle.dump([Evil()], fh)
-    res = runner.invoke(app, ["data", "fetch", "maze", "--from", str(f), "--data-dir", str(tmp_path / "d")])
+    res = runner.invoke(
+        app, ["data", "fetch", "maze", "--from", str(f), "--data-dir", str(tmp_path / "d")]
+    )
     assert res.exit_code == 3 and "refusing to unpickle" in res.stderr
     assert not (tmp_path / "pwned").exists()
 
 
 def test_official_offline_fails_fast_naming_url_and_alternatives(tmp_path):
     t0 = time.monotonic()
-    res = runner.invoke(app, ["data", "fetch", "kitchen", "--source", "official", "--data-dir", str(tmp_path / "d")])
+    res = runner.invoke(
+        app, ["data", "fetch", "kitchen", "--source", "official", "--data-dir", str(tmp_path / "d")]
+    )
     assert time.monotonic() - t0 < 30
     assert res.exit_code == 4
     assert "127.0.0.1:9" in res.stderr and "--from" in res.stderr and "generate" in res.stderr
 
 
 def test_kitchen_without_source_explains(tmp_path):
-    res = runner.invoke(app, ["data", "fetch", "kitchen", "--source", "generate", "--data-dir", str(tmp_path / "d")])
+    res = runner.invoke(
+        app, ["data", "fetch", "kitchen", "--source", "generate", "--data-dir", str(tmp_path / "d")]
+    )
     assert res.exit_code == 3 and "--from FILE" in res.stderr
 
 
@@ -108,14 +154,24 @@ def test_kitchen_without_source_explains(tmp_path):
     ],
 )
 def test_bad_inputs(args, code, needle, tmp_path):
-    res = runner.invoke(app, [*args, "--data-dir", str(tmp_path / "empty")] if args[1] == "fetch" or args[2] == "maze" else args)
+    res = runner.invoke(
+        app,
+        [*args, "--data-dir", str(tmp_path / "empty")]
+        if args[1] == "fetch" or args[2] == "maze"
+        else args,
+    )
     assert res.exit_code == code, res.output
     assert needle in res.stderr
 
 
 def test_info_on_corrupt_dataset(tmp_path):
     root = tmp_path / "d"
-    assert runner.invoke(app, ["data", "fetch", "maze", "--episodes", "3", "--data-dir", str(root)]).exit_code == 0
+    assert (
+        runner.invoke(
+            app, ["data", "fetch", "maze", "--episodes", "3", "--data-dir", str(root)]
+        ).exit_code
+        == 0
+    )
     arr = root / "maze" / "dataset.npz"
     arr.write_bytes(arr.read_bytes()[:-50])
     res = runner.invoke(app, ["data", "info", "maze", "--data-dir", str(root)])

@@ -6,6 +6,7 @@ import typer
 
 from skimo_cli import __version__
 from skimo_cli.cli.commands import data, presets
+from skimo_cli.cli.commands import pretrain as pretrain_cmd
 
 app = typer.Typer(
     name="skimo",
@@ -16,6 +17,7 @@ app = typer.Typer(
 )
 app.add_typer(data.app, name="data")
 app.add_typer(presets.app, name="presets")
+app.command("pretrain")(pretrain_cmd.pretrain)
 
 
 def _version(value: bool) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import json
+import signal
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -81,3 +82,26 @@ def progress_bar(
             prog.update(task, completed=done)
 
         yield update
+
+
+@contextmanager
+def graceful_stop() -> Iterator[Callable[[], bool]]:
+    """SIGINT/SIGTERM ask the loop to stop after the current step (a second Ctrl-C aborts).
+
+    Yields ``should_stop()``; the loop then writes its final checkpoint and closes its logs.
+    """
+    state = {"stop": False}
+    con = err_console()
+
+    def handler(signum: int, _frame: Any) -> None:
+        if state["stop"] and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        state["stop"] = True
+        con.print("[yellow]stopping after this step (checkpoint + logs); Ctrl-C again to abort[/]")
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield lambda: state["stop"]
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)

@@ -19,7 +19,8 @@ from skimo_cli.errors import DataError
 _CELL_OFFSET = 0.7
 
 
-def _walls() -> np.ndarray:
+def maze_walls() -> np.ndarray:
+    """The 42x42 wall grid (True = wall) of the shipped layout, without importing mujoco."""
     resource = resources.files("skimo_cli").joinpath("envs").joinpath("assets")
     text = resource.joinpath("maze40_layout.txt").read_text("utf-8")
     rows = [line.strip() for line in text.splitlines() if line.strip()]
@@ -37,7 +38,7 @@ def maze_cell_coverage(dataset: Dataset) -> dict[str, Any]:
     obs = np.asarray(dataset.observations)
     if obs.ndim != 2 or obs.shape[1] < 2:
         raise DataError(f"maze coverage needs observations [S, >=2], got shape {obs.shape}")
-    walls = _walls()
+    walls = maze_walls()
     h, w = walls.shape
     cells = np.floor(obs[:, :2].astype(np.float64) + _CELL_OFFSET).astype(np.int64)
     inside = (cells[:, 0] >= 0) & (cells[:, 0] < h) & (cells[:, 1] >= 0) & (cells[:, 1] < w)

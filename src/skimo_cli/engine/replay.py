@@ -25,9 +25,14 @@ from skimo_cli.errors import DataError
 
 
 def split_indices(num_trajectories: int, val_fraction: float) -> tuple[np.ndarray, np.ndarray]:
-    """(train, val) trajectory indices by file order: i < (1 - val_fraction) * E is train."""
+    """(train, val) trajectory indices by file order: i < (1 - val_fraction) * E is train.
+
+    With ``val_fraction > 0`` and at least two trajectories, at least one is held out.
+    """
     cut = math.ceil((1.0 - val_fraction) * num_trajectories)
     cut = min(max(cut, 1), num_trajectories)
+    if val_fraction > 0 and num_trajectories >= 2:
+        cut = min(cut, num_trajectories - 1)  # a tiny dataset still gets one validation trajectory
     idx = np.arange(num_trajectories)
     return idx[:cut], idx[cut:]
 

@@ -105,6 +105,13 @@ SCENE_UPDATE_SCHEMA = {
 }
 
 
+def _json_default(obj: Any) -> Any:
+    """orjson fallback: non-contiguous or exotic NumPy arrays and scalars."""
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    raise TypeError(f"cannot serialise {type(obj).__name__} to JSON")
+
+
 def _time(ns: int) -> dict[str, int]:
     return {"sec": int(ns // 1_000_000_000), "nsec": int(ns % 1_000_000_000)}
 
@@ -220,7 +227,7 @@ class McapLog:
         cid = self._channel(topic, schema_name, schema or NUMBERS_SCHEMA)
         seq = self._seq.get(cid, 0)
         self._seq[cid] = seq + 1
-        data = orjson.dumps(message, option=orjson.OPT_SERIALIZE_NUMPY)
+        data = orjson.dumps(message, option=orjson.OPT_SERIALIZE_NUMPY, default=_json_default)
         self._writer.add_message(
             channel_id=cid, log_time=log_time_ns, data=data, publish_time=log_time_ns, sequence=seq
         )

@@ -119,7 +119,7 @@ def _render_summary(s: dict) -> None:
     con = out_console()
     table = Table(title=f"dataset {s['name']}", title_justify="left", show_header=False)
     table.add_column("key", style="bold")
-    table.add_column("value")
+    table.add_column("value", overflow="fold")
     src = s.get("source") or {}
     lengths = s["lengths"]
     rows = [

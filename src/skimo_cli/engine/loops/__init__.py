@@ -1,0 +1,1 @@
+"""Run loops: they orchestrate samplers, learners, logs and checkpoints; they never print."""

@@ -1,0 +1,298 @@
+"""State encoders, skill dynamics, observation decoder, reward, twin Q, target; the model bag.
+
+algorithm.md §1.2. Symbols -> objects:
+
+==========  ==================================  ===========================================
+E_psi       ``WorldModel.encoder``              s -> h, ``state_encoder_layers`` Linear layers
+D_psi       ``WorldModel.dynamics``             [h; z] -> h' (deterministic, not residual)
+R_phi       ``WorldModel.reward``               Critic(E=1) on [h; z]
+Q_phi       ``WorldModel.critic``               Critic(E=2) on [h; z]
+E^-         ``SkiMoModel.target``               EMA copy of (E, D, R, Q), never optimised
+O_theta     ``SkiMoModel.decoder``              h -> N(mu, sigma) over obs, ``obs_decoder_layers``
+p_theta     ``SkiMoModel.prior``                h -> TanhNormal over z (copied as pi_phi in RL)
+E^L_theta   ``SkiMoModel.ll_encoder``           separate E^L, or E_psi itself when "shared"
+pi^L        ``SkiMoModel.ll_policy``            [E^L(s); z] -> TanhNormal over a
+q_theta     ``SkiMoModel.skill_encoder``        MLP (maze) or LSTM (kitchen, calvin)
+==========  ==================================  ===========================================
+
+Observations go through ``SkiMoModel.preprocess`` before every encoder (Maze: position/40 - 0.5,
+velocity/10 when ``env.state_normalization``; algorithm.md §6.4); the encoder methods of
+``SkiMoModel`` apply it, the modules themselves take preprocessed inputs. Everything is built
+in one visible place, :func:`build_model`, with sizes from the preset and an explicit seed.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+from torch import Tensor, nn
+
+from skimo_cli.engine.distributions import TanhNormal
+from skimo_cli.engine.nets import MLP, Critic
+from skimo_cli.engine.skills import (
+    HeadSpec,
+    LowLevelPolicy,
+    SkillEncoderLSTM,
+    SkillEncoderMLP,
+    SkillPrior,
+)
+from skimo_cli.presets.schema import ModelConfig, Preset
+
+MAZE_POSITION_SCALE = 40.0
+MAZE_VELOCITY_SCALE = 10.0
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+class ObsNormalizer(nn.Module):
+    """obs -> obs * scale + shift (buffers). Identity unless built with :meth:`maze`."""
+
+    def __init__(self, obs_dim: int) -> None:
+        super().__init__()
+        self.register_buffer("scale", torch.ones(obs_dim))
+        self.register_buffer("shift", torch.zeros(obs_dim))
+        self.enabled = False
+
+    @classmethod
+    def maze(cls) -> ObsNormalizer:
+        """[x, y, vx, vy] -> [x/40 - 0.5, y/40 - 0.5, vx/10, vy/10] (algorithm.md §6.4)."""
+        n = cls(4)
+        n.scale.copy_(torch.tensor([1 / MAZE_POSITION_SCALE] * 2 + [1 / MAZE_VELOCITY_SCALE] * 2))
+        n.shift.copy_(torch.tensor([-0.5, -0.5, 0.0, 0.0]))
+        n.enabled = True
+        return n
+
+    def forward(self, obs: Tensor) -> Tensor:
+        """obs [..., obs_dim] -> [..., obs_dim]."""
+        return torch.addcmul(self.shift, obs, self.scale) if self.enabled else obs
+
+
+class StateEncoder(nn.Module):
+    """E: preprocessed s [..., obs_dim] -> embedding [..., d_h] (MLP, no output activation)."""
+
+    def __init__(
+        self, obs_dim: int, embed_dim: int, hidden_dim: int, num_layers: int, activation: str,
+        *, generator: torch.Generator,
+    ) -> None:  # fmt: skip
+        super().__init__()
+        self.mlp = MLP(obs_dim, embed_dim, hidden_dim, num_layers, activation, generator=generator)
+
+    def forward(self, obs: Tensor) -> Tensor:
+        return self.mlp(obs)
+
+
+class SkillDynamics(nn.Module):
+    """D: [h; z] -> h' [..., d_h]. Deterministic, not residual, no reward output."""
+
+    def __init__(
+        self, embed_dim: int, skill_dim: int, hidden_dim: int, num_layers: int, activation: str,
+        *, generator: torch.Generator,
+    ) -> None:  # fmt: skip
+        super().__init__()
+        self.mlp = MLP(
+            embed_dim + skill_dim, embed_dim, hidden_dim, num_layers, activation,
+            generator=generator,
+        )  # fmt: skip
+
+    def forward(self, h: Tensor, z: Tensor) -> Tensor:
+        """h [..., d_h], z [..., Z] -> [..., d_h]."""
+        return self.mlp(torch.cat([h, z], dim=-1))
+
+
+class ObsDecoder(nn.Module):
+    """O: h [..., d_h] -> Normal(mu, sigma) over the (preprocessed) observation.
+
+    MLP(d_h -> 2*obs_dim); sigma = 0.7*(tanh(raw) + 1) + 0.1, in (0.1, 1.5).
+    """
+
+    def __init__(
+        self, embed_dim: int, obs_dim: int, hidden_dim: int, num_layers: int, activation: str,
+        *, generator: torch.Generator,
+    ) -> None:  # fmt: skip
+        super().__init__()
+        self.mlp = MLP(
+            embed_dim, 2 * obs_dim, hidden_dim, num_layers, activation, generator=generator
+        )
+
+    def forward(self, h: Tensor) -> tuple[Tensor, Tensor]:
+        """h [..., d_h] -> (mean, std), each [..., obs_dim]."""
+        mean, raw = self.mlp(h).chunk(2, dim=-1)
+        return mean, 0.7 * (torch.tanh(raw) + 1.0) + 0.1
+
+    def log_prob(self, h: Tensor, obs: Tensor) -> Tensor:
+        """log N(obs; O(h)) summed over obs dims: [...]."""
+        mean, std = self(h)
+        u = (obs - mean) / std
+        return (-0.5 * u.square() - torch.log(std) - _HALF_LOG_2PI).sum(-1)
+
+
+class WorldModel(nn.Module):
+    """The HL model psi = (E, D, R, Q); its EMA copy is the target E^- (same class)."""
+
+    def __init__(
+        self, encoder: StateEncoder, dynamics: SkillDynamics, reward: Critic, critic: Critic
+    ) -> None:
+        super().__init__()
+        self.encoder, self.dynamics, self.reward, self.critic = encoder, dynamics, reward, critic
+
+    def encode(self, obs: Tensor) -> Tensor:
+        """preprocessed s [..., obs_dim] -> h [..., d_h]."""
+        return self.encoder(obs)
+
+    def next(self, h: Tensor, z: Tensor) -> Tensor:
+        """h_{t+1} = D(h_t, z_t): [..., d_h]."""
+        return self.dynamics(h, z)
+
+    def predict_reward(self, h: Tensor, z: Tensor) -> Tensor:
+        """R(h, z): [...] (the summed H-step skill reward)."""
+        return self.reward(torch.cat([h, z], dim=-1))[0]
+
+    def Q(self, h: Tensor, z: Tensor) -> Tensor:  # noqa: N802 (the paper's name)
+        """(Q1, Q2)(h, z): [2, ...]."""
+        return self.critic(torch.cat([h, z], dim=-1))
+
+
+@torch.no_grad()
+def soft_update_(target: nn.Module, online: nn.Module, tau: float) -> None:
+    """target <- (1 - tau) * target + tau * online, parameter by parameter (Algorithm 1 l.6)."""
+    t_params = list(target.parameters())
+    o_params = list(online.parameters())
+    if len(t_params) != len(o_params):
+        raise ValueError("target and online modules have different parameters")
+    torch._foreach_lerp_(t_params, o_params, tau)
+
+
+class SkiMoModel(nn.Module):
+    """All SkiMo networks (algorithm.md §1.2). Build with :func:`build_model`.
+
+    Inputs of the ``encode*`` methods are raw observations [..., obs_dim]; they preprocess.
+    """
+
+    def __init__(
+        self,
+        config: ModelConfig,
+        normalizer: ObsNormalizer,
+        world: WorldModel,
+        decoder: ObsDecoder,
+        prior: SkillPrior,
+        ll_encoder: StateEncoder | None,
+        ll_policy: LowLevelPolicy,
+        skill_encoder: SkillEncoderMLP | SkillEncoderLSTM,
+    ) -> None:
+        super().__init__()
+        self.config = config
+        self.skill_horizon = config.skill_horizon
+        self.skill_dim = config.skill_dim
+        self.normalizer = normalizer
+        self.world = world
+        self.target = copy.deepcopy(world)  # psi^- <- psi (Algorithm 1 l.2)
+        self.target.requires_grad_(False)
+        self.decoder = decoder
+        self.prior = prior
+        self.shared_ll_encoder = ll_encoder is None
+        self.ll_encoder = world.encoder if ll_encoder is None else ll_encoder  # alias if shared
+        self.ll_policy = ll_policy
+        self.skill_encoder = skill_encoder
+
+    # -- encoders (preprocess first) -------------------------------------------------------
+    def preprocess(self, obs: Tensor) -> Tensor:
+        """Maze normalisation (or identity): [..., obs_dim] -> [..., obs_dim]."""
+        return self.normalizer(obs)
+
+    def encode(self, obs: Tensor) -> Tensor:
+        """h = E_psi(preprocess(s)): [..., d_h]."""
+        return self.world.encode(self.preprocess(obs))
+
+    @torch.no_grad()
+    def encode_target(self, obs: Tensor) -> Tensor:
+        """h^- = E^-(preprocess(s)), no gradient: [..., d_h]."""
+        return self.target.encode(self.preprocess(obs))
+
+    def encode_ll(self, obs: Tensor) -> Tensor:
+        """e = E^L(preprocess(s)): [..., d_h]."""
+        return self.ll_encoder(self.preprocess(obs))
+
+    # -- heads -------------------------------------------------------------------------------
+    def skill_posterior(self, actions: Tensor, embeds: Tensor) -> TanhNormal:
+        """q(z | a_{0:H}, e_{0:H}): actions [..., H, A], embeds [..., H, d_h] -> [..., Z]."""
+        return self.skill_encoder(actions, embeds)
+
+    def skill_prior(self, h: Tensor) -> TanhNormal:
+        """p(z | h): h [..., d_h] -> TanhNormal [..., Z]."""
+        return self.prior(h)
+
+    def ll_act(self, e: Tensor, z: Tensor) -> Tensor:
+        """pi^L's mode tanh(mu): e [..., d_h], z [..., Z] -> a [..., A]."""
+        return self.ll_policy.act(e, z)
+
+    def decode(self, h: Tensor) -> tuple[Tensor, Tensor]:
+        """O(h) -> (mean, std) over the preprocessed observation."""
+        return self.decoder(h)
+
+    # -- target ------------------------------------------------------------------------------
+    def soft_update_target(self, tau: float) -> None:
+        """E^-, D^-, R^-, Q^- <- (1 - tau) old + tau online."""
+        soft_update_(self.target, self.world, tau)
+
+    def param_groups(self) -> dict[str, list[nn.Parameter]]:
+        """Trainable parameters by module group (target excluded, shared encoder listed once).
+
+        ``hl_model`` = E_psi, D, R, Q; ``decoder`` = O; ``prior`` = p; ``ll`` = E^L (unless
+        shared with E_psi), pi^L, q.
+        """
+        ll: list[nn.Module] = [self.ll_policy, self.skill_encoder]
+        if not self.shared_ll_encoder:
+            ll.insert(0, self.ll_encoder)
+        return {
+            "hl_model": list(self.world.parameters()),
+            "decoder": list(self.decoder.parameters()),
+            "prior": list(self.prior.parameters()),
+            "ll": [p for m in ll for p in m.parameters()],
+        }
+
+
+def build_model(preset: Preset, *, seed: int | None = None) -> SkiMoModel:
+    """All SkiMo networks with Table 2 sizes from ``preset`` (never mutated).
+
+    Weights are drawn from ``torch.Generator().manual_seed(seed)`` (default ``preset.seed``) in
+    a fixed order, so the same preset and seed give the same weights. Built on the CPU; move
+    it with ``.to(device)``.
+    """
+    m, env = preset.model, preset.env
+    g = torch.Generator().manual_seed(preset.seed if seed is None else seed)
+    obs, act = env.obs_dim, env.action_dim
+    u, dh, z, nl, a = m.hidden_dim, m.state_embed_dim, m.skill_dim, m.num_layers, m.activation
+    head = HeadSpec(m.mean_bound, m.log_std_min, m.log_std_max)
+
+    if env.state_normalization:
+        if env.kind != "maze" or obs != 4:
+            raise ValueError(
+                "env.state_normalization is defined only for the 4-D Maze observation "
+                f"(got kind={env.kind!r}, obs_dim={obs})"
+            )
+        normalizer = ObsNormalizer.maze()
+    else:
+        normalizer = ObsNormalizer(obs)
+
+    world = WorldModel(
+        encoder=StateEncoder(obs, dh, u, m.state_encoder_layers, a, generator=g),
+        dynamics=SkillDynamics(dh, z, u, nl, a, generator=g),
+        reward=Critic(dh + z, u, nl, 1, a, generator=g),
+        critic=Critic(dh + z, u, nl, 2, a, generator=g),
+    )
+    decoder = ObsDecoder(dh, obs, u, m.obs_decoder_layers, a, generator=g)
+    prior = SkillPrior(dh, z, u, nl, a, head, generator=g)
+    ll_encoder = (
+        None
+        if m.low_level_encoder == "shared"
+        else StateEncoder(obs, dh, u, m.state_encoder_layers, a, generator=g)
+    )
+    ll_policy = LowLevelPolicy(dh, z, act, u, nl, a, head, generator=g)
+    if m.skill_encoder == "mlp":
+        skill_encoder: SkillEncoderMLP | SkillEncoderLSTM = SkillEncoderMLP(
+            act, m.skill_horizon, dh, z, m.skill_encoder_hidden_dim, nl, a, head, generator=g
+        )
+    else:
+        skill_encoder = SkillEncoderLSTM(act, dh, z, m.skill_encoder_hidden_dim, head, generator=g)
+    return SkiMoModel(m, normalizer, world, decoder, prior, ll_encoder, ll_policy, skill_encoder)
