@@ -30,10 +30,11 @@ install: $(PY) system-deps ## Create .venv and install skimo with its dev tools
 	$(PIP) install -q "$(TORCH_SPEC)"
 	$(PIP) install -q -e '.[dev,hdf5]'
 
-quickstart: install ## Install, then build the Maze data here and show it (no download)
+quickstart: install ## Install, build the Maze data here (no download), pre-train briefly
 	$(SKIMO) data fetch maze --source generate --episodes 300 --jobs 2 --data-dir $(QUICK_DIR)/data --force
 	$(SKIMO) data info maze --data-dir $(QUICK_DIR)/data
-	@echo "quickstart: dataset in $(QUICK_DIR)/data/maze (full set: skimo data fetch maze --jobs 2)"
+	$(SKIMO) pretrain --preset maze --preset debug --steps 200 --data-dir $(QUICK_DIR)/data --runs-dir $(QUICK_DIR)/runs
+	@echo "quickstart: data in $(QUICK_DIR)/data/maze, the run (metrics, checkpoints, MCAP, plot) in $(QUICK_DIR)/runs/maze/"
 
 test: ## The default test suite (no slow tests); what CI runs
 	$(PY) -m pytest -m "not slow" -q

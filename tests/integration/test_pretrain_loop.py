@@ -274,3 +274,35 @@ def test_official_file_fixture_pretrains(tmp_path):
         ],
     )
     assert res.exit_code == 0, res.output
+
+
+def test_ctrl_c_stops_cleanly_with_final_checkpoint(tmp_path, data_root):
+    """A real SIGINT to a running `skimo pretrain`: final checkpoint, closed MCAP, exit 0."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    env = {**os.environ, "SKIMO_DATA_DIR": str(data_root), "SKIMO_RUNS_DIR": str(tmp_path / "runs")}
+    cmd = [sys.executable, "-m", "skimo_cli.cli.app", "pretrain", *TINY, "--steps", "100000", "--json"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not list((tmp_path / "runs").rglob("metrics.jsonl")) or not read_metrics(
+            next((tmp_path / "runs").rglob("metrics.jsonl")).parent
+        ):
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    summary = json.loads(out)
+    assert summary["stopped_early"] and not summary["finished"] and 0 < summary["step"] < 100000
+    assert load_checkpoint(summary["run"])["step"] == summary["step"]
+    assert all(check_mcap(p)["ok"] for p in summary["mcap"])
+    assert "stopping after this step" in err
