@@ -23,6 +23,8 @@ rl:
   total_steps: 2000
   eval_every: 1000
   checkpoint_every: 1000
+  plan_log_every: 500
+  log_rotate_steps: 1500
 cem:
   iterations: 2
   num_samples: 32

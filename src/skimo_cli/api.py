@@ -273,3 +273,341 @@ def pretrain(
     png = run / "plots" / "real_vs_imagined.png"
     summary["plot"] = str(png) if png.exists() else None
     return summary
+
+
+# ----------------------------------------------------------------------------- train / eval
+def find_pretrained(preset_name: str, runs_dir: str | None) -> Path:
+    """The newest *finished* pre-training run of ``preset_name`` under the runs root."""
+    import json
+
+    from skimo_cli.errors import CheckpointError
+    from skimo_cli.paths import runs_root
+
+    root = runs_root(runs_dir) / preset_name
+    candidates = []
+    for summary in sorted(root.glob("*-pretrain*/summary.json")) if root.is_dir() else []:
+        try:
+            if json.loads(summary.read_text(encoding="utf-8")).get("finished"):
+                candidates.append(summary.parent)
+        except (OSError, json.JSONDecodeError):
+            continue
+    if not candidates:
+        raise CheckpointError(
+            f"no finished pre-training run of preset '{preset_name}' under {root.parent}; "
+            f"run `skimo pretrain --preset {preset_name}` first, or pass --pretrained RUN_DIR"
+        )
+    return candidates[-1]
+
+
+def load_pretrained(path: Path, preset: Any) -> dict[str, Any]:
+    """Load a pre-training checkpoint and check it fits ``preset`` (architecture, env dims)."""
+    from skimo_cli.engine.checkpoint import diff_presets, load_checkpoint
+    from skimo_cli.errors import CheckpointError
+
+    ckpt = load_checkpoint(path, kind="pretrain")
+    theirs = ckpt["preset"]
+    ours = preset.model_dump(mode="json")
+    problems = diff_presets(theirs.get("model", {}), ours["model"], "model.")
+    for key in ("obs_dim", "action_dim", "dataset"):
+        if theirs.get("env", {}).get(key) != ours["env"][key]:
+            problems.append(
+                f"env.{key}: {theirs.get('env', {}).get(key)!r} != {ours['env'][key]!r}"
+            )
+    if problems:
+        raise CheckpointError(
+            f"{ckpt['path']} was pre-trained with another preset ({theirs.get('name')}): "
+            + "; ".join(problems[:5])
+            + (" ..." if len(problems) > 5 else "")
+        )
+    return ckpt
+
+
+def _train_one(
+    preset_dict: dict[str, Any],
+    pretrained_path: str,
+    seed: int,
+    *,
+    device: str,
+    runs_dir: str | None,
+    argv: list[str] | None,
+    hooks: Any = None,
+    on_start: Callable[[Path, Any], None] | None = None,
+) -> dict[str, Any]:
+    """One downstream run (one seed) in a new run directory."""
+    import shutil
+
+    from skimo_cli.engine.device import resolve_device
+    from skimo_cli.engine.loops.downstream import TrainRun
+    from skimo_cli.paths import runs_root
+    from skimo_cli.presets import preset_from_dict
+    from skimo_cli.runlog.rundir import create_run_dir
+
+    preset = preset_from_dict({**preset_dict, "seed": seed})
+    dev = resolve_device(device)
+    payload = load_pretrained(Path(pretrained_path), preset)
+    run = create_run_dir(
+        runs_root(runs_dir), preset, f"train-seed{seed}", seed=seed, device=str(dev), argv=argv,
+        extra={"pretrained": payload["path"]},
+    )  # fmt: skip
+    try:
+        job = TrainRun(preset, payload, run, device=dev, seed=seed)
+    except BaseException:
+        shutil.rmtree(run, ignore_errors=True)
+        raise
+    if on_start is not None:
+        on_start(run, job)
+    summary = job.run_until(preset.rl.total_steps, hooks)
+    summary.update(run=str(run), seed=seed, preset=preset.name)
+    return summary
+
+
+def _train_worker(args: tuple) -> dict[str, Any]:
+    import torch
+
+    torch.set_num_threads(1)  # --jobs processes share the cores
+    preset_dict, pretrained, seed, device, runs_dir, argv = args
+    return _train_one(preset_dict, pretrained, seed, device=device, runs_dir=runs_dir, argv=argv)
+
+
+def train(
+    *,
+    presets: list[str],
+    sets: list[str],
+    pretrained: str | None = None,
+    seeds: int | None = None,
+    seed: int | None = None,
+    jobs: int = 1,
+    steps: int | None = None,
+    device: str = "auto",
+    runs_dir: str | None = None,
+    resume: str | None = None,
+    argv: list[str] | None = None,
+    hooks: Any = None,
+    on_start: Callable[[Path, Any], None] | None = None,
+    on_pretrained: Callable[[Path], None] | None = None,
+) -> dict[str, Any]:
+    """Downstream RL (Algorithm 3) from a pre-trained run, one run directory per seed.
+
+    Without ``pretrained`` the newest finished pre-training run of the preset is used.
+    ``seeds=K`` trains seeds 0..K-1 (``jobs`` processes at a time) and summarises over them.
+    """
+    import yaml
+
+    from skimo_cli.engine.device import resolve_device
+    from skimo_cli.errors import CheckpointError
+    from skimo_cli.presets import preset_from_dict
+    from skimo_cli.runlog.rundir import CONFIG, read_manifest
+
+    if steps is not None and steps <= 0:
+        raise UsageError(f"--steps must be positive (got {steps})")
+    if seeds is not None and seed is not None:
+        raise UsageError("--seeds K and --seed S are exclusive")
+    if seeds is not None and seeds <= 0:
+        raise UsageError(f"--seeds must be positive (got {seeds})")
+    if jobs <= 0:
+        raise UsageError(f"--jobs must be positive (got {jobs})")
+    resolve_device(device)  # fail early on a bad --device
+    if resume is not None:
+        from skimo_cli.engine.loops.downstream import TrainRun
+
+        run = Path(resume).expanduser()
+        if not (run / CONFIG).is_file():
+            raise CheckpointError(f"{run} is not a run directory (no {CONFIG})")
+        preset = preset_from_dict(
+            yaml.safe_load((run / CONFIG).read_text(encoding="utf-8")), source=str(run / CONFIG)
+        )
+        manifest = read_manifest(run)
+        payload = load_pretrained(Path(manifest["pretrained"]), preset)
+        dev = resolve_device(device)
+        job = TrainRun(preset, payload, run, device=dev, seed=preset.seed, resume=True)
+        if on_start is not None:
+            on_start(run, job)
+        summary = job.run_until(steps or preset.rl.total_steps, hooks)
+        summary.update(run=str(run), seed=preset.seed, preset=preset.name)
+        return {"runs": [summary], "preset": preset.name, "pretrained": manifest["pretrained"]}
+
+    extra = list(sets)
+    if steps is not None:
+        extra.append(f"rl.total_steps={steps}")
+    preset = _resolve_preset(presets, extra)
+    pre = Path(pretrained).expanduser() if pretrained else find_pretrained(preset.name, runs_dir)
+    payload = load_pretrained(pre, preset)  # validate once, before any run starts
+    if on_pretrained is not None:
+        on_pretrained(Path(payload["path"]))
+    seed_list = list(range(seeds)) if seeds is not None else [preset.seed if seed is None else seed]
+    preset_dict = preset.model_dump(mode="json")
+    results: list[dict[str, Any]] = []
+    if jobs > 1 and len(seed_list) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        args = [(preset_dict, payload["path"], s, device, runs_dir, argv) for s in seed_list]
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+            results = list(pool.map(_train_worker, args))
+    else:
+        for s in seed_list:
+            results.append(
+                _train_one(
+                    preset_dict,
+                    payload["path"],
+                    s,
+                    device=device,
+                    runs_dir=runs_dir,
+                    argv=argv,
+                    hooks=hooks,
+                    on_start=on_start,
+                )
+            )
+    return {
+        "runs": results,
+        "preset": preset.name,
+        "pretrained": payload["path"],
+        **_over_seeds(results),
+    }
+
+
+def _over_seeds(results: list[dict[str, Any]]) -> dict[str, Any]:
+    import numpy as np
+
+    scores = [r["score_recent_mean"] for r in results if r.get("score_recent_mean") is not None]
+    evals = [r["eval"]["score"] for r in results if r.get("eval")]
+    out: dict[str, Any] = {"seeds": [r["seed"] for r in results]}
+    if scores:
+        out["score_recent"] = {"mean": float(np.mean(scores)), "std": float(np.std(scores))}
+    if evals:
+        out["eval_score"] = {"mean": float(np.mean(evals)), "std": float(np.std(evals))}
+    return out
+
+
+def evaluate(
+    target: str,
+    *,
+    episodes: int | None = None,
+    render_offscreen: bool = False,
+    seed: int | None = None,
+    device: str = "auto",
+    out_dir: str | None = None,
+    on_episode: Callable[[dict[str, Any]], None] | None = None,
+) -> dict[str, Any]:
+    """Evaluate a downstream checkpoint (a ``train`` run directory or its .pt file).
+
+    Writes ``eval/<UTC time>/`` next to the checkpoint's run (or ``out_dir``): ``eval.json``
+    with per-episode results and, with ``render_offscreen``, one MP4 per episode and an MCAP
+    log with every step and camera frame.
+    """
+    import datetime as dt
+
+    import torch
+
+    from skimo_cli.engine.agent import SkiMoAgent
+    from skimo_cli.engine.checkpoint import load_checkpoint
+    from skimo_cli.engine.device import resolve_device
+    from skimo_cli.engine.loops.evaluate import (
+        COMPRESSED_IMAGE_SCHEMA,
+        VideoWriter,
+        compressed_image,
+        run_episodes,
+        summarize,
+    )
+    from skimo_cli.engine.rl_learner import RLLearner
+    from skimo_cli.envs.factory import env_spec, make_env
+    from skimo_cli.fsutil import atomic_write_json
+    from skimo_cli.presets import preset_from_dict
+
+    if episodes is not None and episodes <= 0:
+        raise UsageError(f"--episodes must be positive (got {episodes})")
+    dev = resolve_device(device)
+    ckpt = load_checkpoint(Path(target), kind="train")
+    preset = preset_from_dict(ckpt["preset"], source=ckpt["path"])
+    if render_offscreen:
+        from skimo_cli.envs.gl import require_offscreen_gl
+
+        require_offscreen_gl()
+    shell = {
+        "kind": "pretrain",
+        "path": ckpt["path"],
+        "preset": ckpt["preset"],
+        "state": {"model": ckpt["state"]["model"]},
+    }
+    learner = RLLearner.from_pretrained(shell, preset, dev)
+    learner.load_state_dict(ckpt["state"])
+    agent = SkiMoAgent(learner.model, learner.policy, preset, dev)
+    n = episodes or preset.eval.episodes
+    s = preset.seed + 20_000 if seed is None else seed
+    run_dir = Path(ckpt["path"]).parent.parent
+    stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    out = Path(out_dir) if out_dir else run_dir / "eval" / stamp
+    out.mkdir(parents=True, exist_ok=True)
+    size = preset.eval.render_size
+    env = make_env(preset, render_mode="rgb_array" if render_offscreen else None, render_size=size)
+    videos: list[str] = []
+    mcap = None
+    writer: dict[str, Any] = {"video": None, "episode": -1}
+    if render_offscreen:
+        import yaml
+
+        from skimo_cli.runlog.mcap_log import McapLog
+        from skimo_cli.runlog.rundir import CONFIG
+
+        mcap = McapLog(
+            out / "eval.mcap",
+            manifest={"command": "eval", "checkpoint": ckpt["path"], "seed": s, "episodes": n},
+            config_yaml=yaml.safe_dump(ckpt["preset"], sort_keys=False)
+            if not (run_dir / CONFIG).exists()
+            else (run_dir / CONFIG).read_text(encoding="utf-8"),
+        )
+    counter = {"t": 0}
+
+    def on_step(ep: int, t: int, obs, action, reward: float, done: bool, skill) -> None:
+        if mcap is None:
+            return
+        if writer["episode"] != ep:
+            if writer["video"] is not None:
+                videos.append(str(writer["video"].close()))
+            writer["video"] = VideoWriter(out / f"episode_{ep:03d}.mp4", preset.eval.video_fps)
+            writer["episode"] = ep
+        frame = env.render()
+        writer["video"].add(frame)
+        ts = counter["t"] * 10_000_000
+        counter["t"] += 1
+        mcap.log("/eval/step", {"step": counter["t"], "episode": ep, "t": t, "state": obs, "action": action,
+                                "reward": reward, "skill": skill, "done": done}, log_time_ns=ts)  # fmt: skip
+        mcap.log("/eval/camera", compressed_image(frame, ts), log_time_ns=ts,
+                 schema_name="foxglove.CompressedImage", schema=COMPRESSED_IMAGE_SCHEMA)  # fmt: skip
+
+    gen = torch.Generator(device="cpu").manual_seed(s)
+    try:
+        results = run_episodes(
+            agent,
+            env,
+            preset,
+            n,
+            seed=s,
+            generator=gen,
+            schedule_step=int(ckpt["loop"]["schedule_step"]),
+            on_step=on_step,
+        )
+        if writer["video"] is not None:
+            videos.append(str(writer["video"].close()))
+    finally:
+        if mcap is not None:
+            mcap.close()
+        env.close()
+    for r in results:
+        if on_episode is not None:
+            on_episode(r)
+    spec = env_spec(preset)
+    report = {
+        "checkpoint": ckpt["path"],
+        "preset": preset.name,
+        "env_step": int(ckpt["step"]),
+        "seed": s,
+        "metric": spec.score_name,
+        **summarize(results, spec.score_name),
+        "per_episode": results,
+        "out_dir": str(out),
+        "videos": videos,
+        "mcap": str(out / "eval.mcap") if mcap is not None else None,
+    }
+    atomic_write_json(out / "eval.json", report)
+    return report

@@ -75,3 +75,48 @@ def test_too_short_dataset_is_a_clear_error():
     ds = _dataset([10, 12])
     with pytest.raises(DataError, match="no train trajectory has the 101 steps"):
         WindowSampler(ds, np.arange(2), window=101)
+
+
+def _episode(k, obs_dim=3, z=2, start=0.0):
+    obs = np.arange(start, start + k + 1, dtype=np.float32)[:, None].repeat(obs_dim, 1)
+    skills = np.arange(start, start + k, dtype=np.float32)[:, None].repeat(z, 1)
+    rewards = np.zeros(k, np.float32)
+    rewards[-1] = 100
+    dones = np.zeros(k, np.float32)
+    dones[-1] = 1
+    return obs, skills, rewards, dones
+
+
+def test_episode_replay_windows_and_end_oversampling():
+    from skimo_cli.engine.replay import EpisodeReplay
+
+    rb = EpisodeReplay(3, 2, capacity=10_000)
+    rb.add_episode(*_episode(3, start=1000))  # too short for N = 5: never sampled
+    rb.add_episode(*_episode(20))
+    assert len(rb) == 23 and rb.num_episodes == 2 and rb.can_sample(5) and not rb.can_sample(21)
+    b = rb.sample(20000, 5, np.random.default_rng(0))
+    assert b["obs"].shape == (20000, 6, 3) and b["skills"].shape == (20000, 5, 2)
+    first = b["obs"][:, 0, 0]
+    assert first.max() <= 15 and first.min() >= 0  # start clipped to K - N = 15
+    np.testing.assert_array_equal(b["obs"][:, :, 0], first[:, None] + np.arange(6))
+    np.testing.assert_array_equal(b["skills"][:, :, 0], b["obs"][:, :-1, 0])
+    # the last window has probability N/K = 5/20, every other start 1/20
+    assert abs(np.mean(first == 15) - 0.25) < 0.02 and abs(np.mean(first == 3) - 0.05) < 0.01
+    assert np.all((b["rewards"][:, -1] == 100) == (first == 15))
+
+
+def test_episode_replay_capacity_and_state_round_trip():
+    from skimo_cli.engine.replay import EpisodeReplay
+
+    rb = EpisodeReplay(3, 2, capacity=25)
+    for i in range(4):
+        rb.add_episode(*_episode(10, start=100 * i))
+    assert len(rb) <= 25 and rb.episode(0)["obs"][0, 0] == 200  # the oldest two were dropped
+    rb2 = EpisodeReplay(3, 2, capacity=1)
+    rb2.load_state_dict(rb.state_dict())
+    a = rb.sample(64, 4, np.random.default_rng(3))
+    b = rb2.sample(64, 4, np.random.default_rng(3))
+    for key, v in a.items():
+        np.testing.assert_array_equal(v, b[key])
+    with pytest.raises(ValueError, match="episode shapes"):
+        rb.add_episode(np.zeros((3, 3)), np.zeros((3, 2)), np.zeros(3), np.zeros(3))

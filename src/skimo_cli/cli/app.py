@@ -6,7 +6,9 @@ import typer
 
 from skimo_cli import __version__
 from skimo_cli.cli.commands import data, presets
+from skimo_cli.cli.commands import eval as eval_cmd
 from skimo_cli.cli.commands import pretrain as pretrain_cmd
+from skimo_cli.cli.commands import train as train_cmd
 
 app = typer.Typer(
     name="skimo",
@@ -18,6 +20,8 @@ app = typer.Typer(
 app.add_typer(data.app, name="data")
 app.add_typer(presets.app, name="presets")
 app.command("pretrain")(pretrain_cmd.pretrain)
+app.command("train")(train_cmd.train)
+app.command("eval")(eval_cmd.eval_)
 
 
 def _version(value: bool) -> None:

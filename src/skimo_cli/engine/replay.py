@@ -82,3 +82,150 @@ def rng_from_state(state: dict[str, Any]) -> np.random.Generator:
     bg = np.random.PCG64()
     bg.state = state
     return np.random.Generator(bg)
+
+
+class EpisodeReplay:
+    """High-level replay of complete episodes for downstream RL (algorithm.md §6.1).
+
+    Episode e stores K_e skill transitions: observations [K_e + 1, obs_dim] (the state at each
+    skill boundary, with one more at the end), skills [K_e, Z], summed H-step rewards [K_e] and
+    done flags [K_e]. Only complete episodes are sampleable (an unfinished one lives with the
+    caller until it ends).
+
+    Sampling (the official ``SeqSampler(N, sample_last_more=True)``): an episode uniformly
+    among those with K_e >= N, a start t uniform in {0..K_e - 1} clipped to K_e - N, so the last
+    window gets probability N/K_e: the end of an episode, where the sparse reward is, is
+    oversampled. Returns N + 1 observations and N skills / rewards / dones.
+
+    Storage is flat, growable arrays with per-episode offsets, so a batch is one gather.
+    ``capacity`` counts skill transitions (Table 2 'Replay buffer size'; the official code
+    counts episodes): when exceeded, the oldest episodes are dropped.
+    """
+
+    def __init__(self, obs_dim: int, skill_dim: int, capacity: int) -> None:
+        self.obs_dim, self.skill_dim, self.capacity = obs_dim, skill_dim, capacity
+        self._obs = np.zeros((1024, obs_dim), np.float32)
+        self._skills = np.zeros((1024, skill_dim), np.float32)
+        self._rewards = np.zeros(1024, np.float32)
+        self._dones = np.zeros(1024, np.float32)
+        self.obs_off: list[int] = []  # start row of each episode in _obs
+        self.tr_off: list[int] = []  # start row of each episode in the transition arrays
+        self.lengths: list[int] = []  # K_e
+        self._n_obs = 0
+        self._n_tr = 0
+
+    # -- storage -------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return self._n_tr
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.lengths)
+
+    @staticmethod
+    def _grow(arr: np.ndarray, need: int) -> np.ndarray:
+        if need <= len(arr):
+            return arr
+        new = np.zeros((max(need, 2 * len(arr)), *arr.shape[1:]), arr.dtype)
+        new[: len(arr)] = arr
+        return new
+
+    def add_episode(
+        self, obs: np.ndarray, skills: np.ndarray, rewards: np.ndarray, dones: np.ndarray
+    ) -> None:
+        """obs [K+1, obs_dim], skills [K, Z], rewards [K], dones [K] (K >= 1)."""
+        k = len(skills)
+        if k < 1 or obs.shape != (k + 1, self.obs_dim) or skills.shape != (k, self.skill_dim):
+            raise ValueError(
+                f"episode shapes: obs {obs.shape}, skills {skills.shape} (need [K+1, {self.obs_dim}], [K, {self.skill_dim}])"
+            )
+        if len(rewards) != k or len(dones) != k:
+            raise ValueError(
+                f"episode has {k} skills but {len(rewards)} rewards and {len(dones)} dones"
+            )
+        self._obs = self._grow(self._obs, self._n_obs + k + 1)
+        for name in ("_skills", "_rewards", "_dones"):
+            setattr(self, name, self._grow(getattr(self, name), self._n_tr + k))
+        self._obs[self._n_obs : self._n_obs + k + 1] = obs
+        self._skills[self._n_tr : self._n_tr + k] = skills
+        self._rewards[self._n_tr : self._n_tr + k] = rewards
+        self._dones[self._n_tr : self._n_tr + k] = dones
+        self.obs_off.append(self._n_obs)
+        self.tr_off.append(self._n_tr)
+        self.lengths.append(k)
+        self._n_obs += k + 1
+        self._n_tr += k
+        if self._n_tr > self.capacity:
+            self._evict()
+
+    def _evict(self) -> None:
+        drop, removed = 0, 0
+        while self._n_tr - removed > self.capacity and drop < len(self.lengths) - 1:
+            removed += self.lengths[drop]
+            drop += 1
+        o0, t0 = self.obs_off[drop], self.tr_off[drop]
+        self._obs[: self._n_obs - o0] = self._obs[o0 : self._n_obs]
+        for name in ("_skills", "_rewards", "_dones"):
+            arr = getattr(self, name)
+            arr[: self._n_tr - t0] = arr[t0 : self._n_tr]
+        self.obs_off = [o - o0 for o in self.obs_off[drop:]]
+        self.tr_off = [t - t0 for t in self.tr_off[drop:]]
+        self.lengths = self.lengths[drop:]
+        self._n_obs -= o0
+        self._n_tr -= t0
+
+    def episode(self, e: int) -> dict[str, np.ndarray]:
+        o, t, k = self.obs_off[e], self.tr_off[e], self.lengths[e]
+        return {
+            "obs": self._obs[o : o + k + 1],
+            "skills": self._skills[t : t + k],
+            "rewards": self._rewards[t : t + k],
+            "dones": self._dones[t : t + k],
+        }
+
+    # -- sampling ------------------------------------------------------------------------------
+    def can_sample(self, n: int) -> bool:
+        return any(k >= n for k in self.lengths)
+
+    def sample(self, batch_size: int, n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """``obs`` [B, N+1, obs_dim], ``skills`` [B, N, Z], ``rewards`` [B, N], ``dones`` [B, N]."""
+        lengths = np.asarray(self.lengths, dtype=np.int64)
+        eligible = np.flatnonzero(lengths >= n)
+        if len(eligible) == 0:
+            raise ValueError(f"no stored episode has the {n} skills a training window needs")
+        e = eligible[rng.integers(0, len(eligible), size=batch_size)]
+        k = lengths[e]
+        t = np.minimum(np.floor(rng.random(batch_size) * k).astype(np.int64), k - n)
+        obs_rows = (np.asarray(self.obs_off, dtype=np.int64)[e] + t)[:, None] + np.arange(n + 1)
+        tr_rows = (np.asarray(self.tr_off, dtype=np.int64)[e] + t)[:, None] + np.arange(n)
+        return {
+            "obs": self._obs[obs_rows],
+            "skills": self._skills[tr_rows],
+            "rewards": self._rewards[tr_rows],
+            "dones": self._dones[tr_rows],
+        }
+
+    # -- checkpoints -------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        import torch
+
+        return {
+            "obs": torch.from_numpy(self._obs[: self._n_obs].copy()),
+            "skills": torch.from_numpy(self._skills[: self._n_tr].copy()),
+            "rewards": torch.from_numpy(self._rewards[: self._n_tr].copy()),
+            "dones": torch.from_numpy(self._dones[: self._n_tr].copy()),
+            "lengths": list(self.lengths),
+            "capacity": self.capacity,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.__init__(self.obs_dim, self.skill_dim, int(state["capacity"]))  # type: ignore[misc]
+        obs, skills = state["obs"].numpy(), state["skills"].numpy()
+        rewards, dones = state["rewards"].numpy(), state["dones"].numpy()
+        o = t = 0
+        for k in state["lengths"]:
+            self.add_episode(
+                obs[o : o + k + 1], skills[t : t + k], rewards[t : t + k], dones[t : t + k]
+            )
+            o += k + 1
+            t += k

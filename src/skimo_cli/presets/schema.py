@@ -327,7 +327,23 @@ class RLConfig(_Frozen):
         default=1, gt=0, description="Episodes per periodic evaluation (official: 1)."
     )
     checkpoint_every: int = Field(
-        default=50_000, gt=0, description="Env steps between checkpoints."
+        default=50_000,
+        gt=0,
+        description="Env steps between checkpoints (written at the next episode end, with the replay buffer).",
+    )
+    plan_log_every: int = Field(
+        default=10_000,
+        gt=0,
+        description="Env steps between MCAP records of the planner's view (elite skill sequences, their predicted returns, decoded imagined states).",
+    )
+    log_env_steps: bool = Field(
+        default=True,
+        description="Log every real env step (state, action, reward, skill, done) to MCAP.",
+    )
+    log_rotate_steps: int = Field(
+        default=250_000,
+        gt=0,
+        description="Env steps per MCAP file before the next file is started.",
     )
 
     @model_validator(mode="after")

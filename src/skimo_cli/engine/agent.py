@@ -1,0 +1,88 @@
+"""The acting side of downstream RL (Algorithm 3 lines 8-11; algorithm.md §4.6, §5).
+
+:class:`SkiMoAgent` picks a skill every H env steps and decodes it into primitive actions with
+the frozen low-level policy:
+
+* during warm-up (env step < ``rl.warmup_steps``) the skill is a sample of the task policy,
+  which still equals the pre-trained skill prior (§5: warm-up skills come from the prior);
+* after warm-up, with ``rl.use_cem``, CEM plans in skill space through the skill dynamics model
+  (Algorithm 2, :func:`skimo_cli.engine.planner.cem_plan`), warm-started from the previous plan
+  when the preset says so;
+* without CEM ("SkiMo w/o CEM"), a sample of the task policy in training, its mode in evaluation.
+
+The low-level action is always the mode tanh(mu) of pi^L(a | E^L(s), z) (§1.2).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from skimo_cli.engine.planner import PlannerModel, cem_plan, planning_schedule
+from skimo_cli.engine.world_model import SkiMoModel
+
+
+class SkiMoAgent:
+    def __init__(
+        self, model: SkiMoModel, policy: torch.nn.Module, preset: Any, device: torch.device
+    ) -> None:
+        self.model, self.policy, self.preset, self.device = model, policy, preset, device
+        self.rl, self.cem = preset.rl, preset.cem
+        self.planner_model = PlannerModel.from_model(model, policy)
+
+    def _obs(self, obs: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
+
+    @torch.no_grad()
+    def choose_skill(
+        self,
+        obs: np.ndarray,
+        *,
+        env_step: int,
+        schedule_step: int,
+        prev_mean: torch.Tensor | None,
+        explore: bool,
+        generator: torch.Generator,
+    ) -> tuple[torch.Tensor, torch.Tensor | None, dict[str, Any]]:
+        """Skill z [Z] for state ``obs`` [obs_dim], the plan mean for the next call, plan stats."""
+        h = self.model.encode(self._obs(obs)[None])  # [1, d_h]
+        warming_up = explore and env_step < self.rl.warmup_steps
+        if warming_up or not self.rl.use_cem:
+            dist = self.policy(h)
+            z = dist.rsample(generator)[0] if explore else dist.mode[0]
+            return z, None, {}
+        schedule = planning_schedule(self.cem, self.rl, schedule_step)
+        z, mean, stats = cem_plan(
+            self.planner_model,
+            h[0],
+            prev_mean,
+            schedule,
+            self.cem,
+            self.rl.gamma,
+            generator,
+            explore=explore,
+        )
+        stats["horizon"] = schedule.horizon
+        return z, mean, stats
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, z: torch.Tensor) -> np.ndarray:
+        """Primitive action a = tanh(mu_piL(E^L(s), z)) as float32 [action_dim]."""
+        e = self.model.encode_ll(self._obs(obs)[None])
+        return self.model.ll_act(e, z[None])[0].cpu().numpy()
+
+    @torch.no_grad()
+    def imagine(self, obs: np.ndarray, skills: torch.Tensor) -> np.ndarray:
+        """Decoded open-loop states for a skill sequence ``skills`` [n, Z] from ``obs``:
+        [n + 1, obs_dim] in raw (un-normalised) units (the planner's view, for logs)."""
+        h = self.model.encode(self._obs(obs)[None])[0]
+        latents = [h]
+        for z in skills:
+            h = self.model.world.next(h, z)
+            latents.append(h)
+        mean, _ = self.model.decode(torch.stack(latents))
+        norm = self.model.normalizer
+        out = (mean - norm.shift) / norm.scale if norm.enabled else mean
+        return out.cpu().numpy()

@@ -1,0 +1,391 @@
+"""The downstream RL loop (Algorithm 3; algorithm.md §5): act, store, update, evaluate, log.
+
+One episode: reset, then repeatedly choose a skill (:class:`~skimo_cli.engine.agent.SkiMoAgent`:
+prior samples during warm-up, CEM afterwards) and run the frozen low-level policy for up to H
+env steps, summing the reward into one high-level transition (state, skill, summed reward,
+done). Whenever at least ``rl.env_steps_per_update`` env steps have passed since the last
+round, and only at a skill boundary (as the official runner), past warm-up: a round of
+``rl.minibatches_per_update`` updates on N+1-state windows from the replay of complete
+episodes (with ``rl.warmup_update_burst`` the first round adds
+``warmup_steps * minibatches / env_steps_per_update`` updates). The planning schedules read the
+env step of the last round, as in the official code.
+
+Checkpoints (every ``rl.checkpoint_every`` env steps, written at the next episode end, and at the
+end) hold the learner, the replay buffer, every random state (replay sampling, update noise,
+acting noise, the env's own generator) and the loop counters, so ``--resume`` continues exactly.
+The loop never prints; it reports through :class:`TrainHooks`.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from skimo_cli.engine.agent import SkiMoAgent
+from skimo_cli.engine.checkpoint import load_checkpoint, save_checkpoint
+from skimo_cli.engine.replay import EpisodeReplay, rng_from_state, rng_state
+from skimo_cli.engine.rl_learner import RLLearner
+from skimo_cli.envs.factory import env_spec, make_env
+from skimo_cli.errors import CheckpointError
+from skimo_cli.fsutil import atomic_write_json
+from skimo_cli.presets import Preset, preset_to_dict
+from skimo_cli.runlog.mcap_log import McapLog, line_strip_scene
+from skimo_cli.runlog.metrics import MetricsWriter
+from skimo_cli.runlog.rundir import CONFIG, read_manifest
+
+SUMMARY_FILE = "summary.json"
+LOG_NS_PER_STEP = 10_000_000  # MCAP log time = env step x 10 ms (the Maze control period)
+
+
+@dataclass
+class TrainHooks:
+    on_episode: Callable[[dict[str, Any]], None] | None = None
+    on_update: Callable[[int, dict[str, float]], None] | None = None
+    on_eval: Callable[[int, dict[str, float]], None] | None = None
+    should_stop: Callable[[], bool] = field(default=lambda: False)
+
+
+def episode_score(preset: Preset, ret: float, info: dict[str, Any]) -> float:
+    """The paper's metric: Maze success (return / 100), else completed subtasks (= return)."""
+    return env_spec(preset).score_scale * ret
+
+
+class TrainRun:
+    """State of one downstream run (fresh or resumed) in the run directory ``run``."""
+
+    def __init__(
+        self,
+        preset: Preset,
+        pretrained: dict[str, Any],
+        run: Path,
+        *,
+        device: torch.device,
+        seed: int,
+        resume: bool = False,
+    ) -> None:
+        self.preset, self.run, self.device, self.seed = preset, Path(run), device, seed
+        self.rl = preset.rl
+        self.spec = env_spec(preset)
+        self.env = make_env(preset)
+        self.learner = RLLearner.from_pretrained(pretrained, preset, device)
+        self.agent = SkiMoAgent(self.learner.model, self.learner.policy, preset, device)
+        self.replay = EpisodeReplay(preset.env.obs_dim, preset.model.skill_dim, self.rl.buffer_size)
+        self.rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2,)))
+        self.update_gen = torch.Generator(device="cpu").manual_seed(seed + 11)
+        self.act_gen = torch.Generator(device="cpu").manual_seed(seed + 12)
+        self.pretrained_path = str(pretrained.get("path", ""))
+        self.env_step = 0
+        self.episodes = 0
+        self.updates = 0
+        self.schedule_step = 0
+        self.since_update = 0
+        self.burst_done = False
+        self.next_eval = self.rl.eval_every
+        self.next_checkpoint = self.rl.checkpoint_every
+        self.next_plan_log = 0
+        self.env_seeded = False
+        self.recent_scores: list[float] = []
+        if resume:
+            self._restore()
+
+    # -- checkpoints -------------------------------------------------------------------------
+    def checkpoint(self) -> Path:
+        env_rng = self.env.unwrapped.np_random.bit_generator.state if self.env_seeded else None
+        payload = {
+            "kind": "train",
+            "step": self.env_step,
+            "seed": self.seed,
+            "preset": preset_to_dict(self.preset),
+            "pretrained": self.pretrained_path,
+            "state": self.learner.state_dict(),
+            "replay": self.replay.state_dict(),
+            "rng": {
+                "replay": rng_state(self.rng),
+                "update": self.update_gen.get_state(),
+                "act": self.act_gen.get_state(),
+                "env": env_rng,
+            },
+            "loop": {
+                "episodes": self.episodes,
+                "updates": self.updates,
+                "schedule_step": self.schedule_step,
+                "since_update": self.since_update,
+                "burst_done": self.burst_done,
+                "next_eval": self.next_eval,
+                "next_checkpoint": self.next_checkpoint,
+                "next_plan_log": self.next_plan_log,
+                "recent_scores": list(self.recent_scores),
+            },
+        }
+        return save_checkpoint(self.run, payload)
+
+    def _restore(self) -> None:
+        ckpt = load_checkpoint(self.run, kind="train")
+        if ckpt["preset"] != preset_to_dict(self.preset):
+            raise CheckpointError(
+                f"{ckpt['path']}: the checkpoint's preset differs from the run's config.yaml"
+            )
+        try:
+            self.learner.load_state_dict(ckpt["state"])
+        except (RuntimeError, ValueError, KeyError) as e:
+            raise CheckpointError(f"{ckpt['path']}: does not match this model ({e})") from None
+        self.replay.load_state_dict(ckpt["replay"])
+        self.rng = rng_from_state(ckpt["rng"]["replay"])
+        self.update_gen.set_state(ckpt["rng"]["update"])
+        self.act_gen.set_state(ckpt["rng"]["act"])
+        if ckpt["rng"]["env"] is not None:
+            self.env.reset(seed=self.seed)  # creates the generator; its state is replaced next
+            self.env.unwrapped.np_random.bit_generator.state = ckpt["rng"]["env"]
+            self.env_seeded = True
+        loop = ckpt["loop"]
+        self.env_step = int(ckpt["step"])
+        for key in (
+            "episodes",
+            "updates",
+            "schedule_step",
+            "since_update",
+            "next_eval",
+            "next_checkpoint",
+            "next_plan_log",
+        ):
+            setattr(self, key, int(loop[key]))
+        self.burst_done = bool(loop["burst_done"])
+        self.recent_scores = [float(x) for x in loop["recent_scores"]]
+
+    # -- updates -------------------------------------------------------------------------------
+    def _update_round(self) -> dict[str, float]:
+        n, k = self.rl.planning_horizon, self.rl.minibatches_per_update
+        if not self.burst_done and self.rl.warmup_update_burst:
+            k += (
+                self.rl.warmup_steps
+                * self.rl.minibatches_per_update
+                // self.rl.env_steps_per_update
+            )
+        self.burst_done = True
+        sums: dict[str, float] = {}
+        for _ in range(k):
+            batch = {
+                key: torch.from_numpy(v)
+                for key, v in self.replay.sample(self.rl.batch_size, n, self.rng).items()
+            }
+            metrics = self.learner.update(batch, self.update_gen)
+            for key, v in metrics.items():
+                sums[key] = sums.get(key, 0.0) + v
+        self.updates += k
+        self.schedule_step = self.env_step
+        return {key: v / k for key, v in sums.items()}
+
+    # -- episodes ------------------------------------------------------------------------------
+    def _reset(self, env: Any, seed: int | None) -> np.ndarray:
+        obs, _info = env.reset(seed=seed)
+        return obs
+
+    def run_episode(
+        self,
+        mcap: McapLog | None,
+        metrics: MetricsWriter | None,
+        hooks: TrainHooks,
+        *,
+        total_steps: int,
+    ) -> dict[str, Any]:
+        """One training episode, with update rounds at skill boundaries."""
+        env, rl, big_h = self.env, self.rl, self.preset.model.skill_horizon
+        obs = self._reset(env, None if self.env_seeded else self.seed)
+        self.env_seeded = True
+        hl_obs, hl_skills, hl_rewards, hl_dones = [obs.astype(np.float32)], [], [], []
+        path = [obs[:2].copy()]
+        prev_mean = None
+        done = False
+        ret, t, info = 0.0, 0, {}
+        while not done:
+            plan_logged = self.env_step >= self.next_plan_log and self.env_step >= rl.warmup_steps
+            z, prev_mean, stats = self.agent.choose_skill(
+                obs, env_step=self.env_step, schedule_step=self.schedule_step,
+                prev_mean=prev_mean if self.preset.cem.warm_start else None,
+                explore=True, generator=self.act_gen,
+            )  # fmt: skip
+            if plan_logged and mcap is not None and stats:
+                self._log_plan(mcap, obs, stats)
+                self.next_plan_log = self.env_step + rl.plan_log_every
+            skill_reward = 0.0
+            z_np = z.cpu().numpy()
+            for _ in range(big_h):
+                action = self.agent.act(obs, z)
+                obs, reward, terminated, truncated, info = env.step(action)
+                done = bool(terminated or truncated)
+                skill_reward += float(reward)
+                if mcap is not None and rl.log_env_steps:
+                    mcap.log(
+                        "/train/step",
+                        {"step": self.env_step, "episode": self.episodes, "t": t, "state": obs, "action": action,
+                         "reward": float(reward), "skill": z_np, "done": done},
+                        log_time_ns=self.env_step * LOG_NS_PER_STEP,
+                    )  # fmt: skip
+                self.env_step += 1
+                self.since_update += 1
+                t += 1
+                if self.preset.env.kind == "maze":
+                    path.append(obs[:2].copy())
+                if done:
+                    break
+            ret += skill_reward
+            hl_obs.append(obs.astype(np.float32))
+            hl_skills.append(z_np)
+            hl_rewards.append(skill_reward * self.preset.env.reward_scale)
+            hl_dones.append(1.0 if done else 0.0)  # a timeout counts as terminal (§3.2)
+            if self.since_update >= rl.env_steps_per_update:
+                self.since_update = 0
+                if self.env_step >= rl.warmup_steps and self.replay.can_sample(rl.planning_horizon):
+                    m = self._update_round()
+                    if metrics is not None:
+                        metrics.write(
+                            {"step": self.env_step, "phase": "update", "updates": self.updates, **m}
+                        )
+                    if hooks.on_update:
+                        hooks.on_update(self.env_step, m)
+            if self.env_step >= total_steps and not done:
+                pass  # finish the episode: only complete episodes are stored and sampleable
+        self.replay.add_episode(
+            np.stack(hl_obs),
+            np.stack(hl_skills),
+            np.asarray(hl_rewards, np.float32),
+            np.asarray(hl_dones, np.float32),
+        )
+        self.episodes += 1
+        score = episode_score(self.preset, ret, info)
+        self.recent_scores = (self.recent_scores + [score])[-20:]
+        record = {"step": self.env_step, "phase": "episode", "episode": self.episodes, "return": ret,
+                  "score": score, "length": t, "success": bool(info.get("success", False))}  # fmt: skip
+        if metrics is not None:
+            metrics.write(record)
+        if mcap is not None and self.preset.env.kind == "maze":
+            ts = self.env_step * LOG_NS_PER_STEP
+            mcap.scene(
+                "/train/paths",
+                line_strip_scene([(f"episode-{self.episodes}", path, (0.1, 0.3, 0.9, 1.0))], ts),
+                log_time_ns=ts,
+            )
+        if hooks.on_episode:
+            hooks.on_episode(record)
+        return record
+
+    @torch.no_grad()
+    def evaluate(self, episodes: int) -> dict[str, Any]:
+        """Evaluation episodes without exploration noise (periodic evaluation, §5)."""
+        from skimo_cli.engine.loops.evaluate import run_episodes, summarize
+
+        gen = torch.Generator(device="cpu").manual_seed(self.seed + 1000 + self.env_step)
+        results = run_episodes(
+            self.agent, self._eval_env(), self.preset, episodes, seed=self.seed + 10_000,
+            generator=gen, schedule_step=self.schedule_step,
+        )  # fmt: skip
+        return {"episodes": results, **summarize(results, self.spec.score_name)}
+
+    def _eval_env(self) -> Any:
+        if not hasattr(self, "_eval_env_cache"):
+            self._eval_env_cache = make_env(self.preset)
+        return self._eval_env_cache
+
+    def _log_plan(self, mcap: McapLog, obs: np.ndarray, stats: dict[str, Any]) -> None:
+        ts = self.env_step * LOG_NS_PER_STEP
+        elites = stats.get("elite_actions")
+        returns = stats.get("elite_returns")
+        if elites is None or returns is None:
+            return
+        elites = elites.cpu()
+        returns = returns.cpu()
+        top = torch.argsort(returns, descending=True)[: min(8, len(returns))]
+        imagined = [self.agent.imagine(obs, elites[i].to(self.device)) for i in top]
+        mcap.log(
+            "/train/plan",
+            {"step": self.env_step, "state": obs, "horizon": int(stats.get("horizon", elites.shape[1])),
+             "elite_returns": returns[top].numpy(), "elite_skills": elites[top].numpy(),
+             "imagined_states": np.stack(imagined)},
+            log_time_ns=ts,
+        )  # fmt: skip
+        if self.preset.env.kind == "maze":
+            strips = [
+                (f"imagined-{j}", [tuple(p) for p in im[:, :2]], (1.0, 0.5, 0.0, 0.8))
+                for j, im in enumerate(imagined)
+            ]
+            mcap.scene("/train/plan_paths", line_strip_scene(strips, ts), log_time_ns=ts)
+
+    # -- the loop ------------------------------------------------------------------------------
+    def _open_log(self) -> McapLog:
+        logs = self.run / "logs"
+        index = len(list(logs.glob("train-*.mcap"))) if logs.exists() else 0
+        return McapLog(
+            logs / f"train-{index:03d}.mcap",
+            manifest=read_manifest(self.run),
+            config_yaml=(self.run / CONFIG).read_text(encoding="utf-8"),
+        )
+
+    def run_until(self, total_steps: int, hooks: TrainHooks | None = None) -> dict[str, Any]:
+        hooks = hooks or TrainHooks()
+        if self.env_step > 0:
+            MetricsWriter.truncate_after(self.run, self.env_step)
+        metrics = MetricsWriter(self.run)
+        mcap = self._open_log()
+        file_start = self.env_step
+        stopped = False
+        last_eval: dict[str, Any] = {}
+        t0, s0 = time.perf_counter(), self.env_step
+        try:
+            while self.env_step < total_steps:
+                self.run_episode(mcap, metrics, hooks, total_steps=total_steps)
+                if self.env_step >= self.next_eval:
+                    ev = self.evaluate(self.rl.eval_episodes)
+                    last_eval = {"score": ev["score_mean"], "return": ev["return_mean"]}
+                    metrics.write(
+                        {
+                            "step": self.env_step,
+                            "phase": "eval",
+                            "eval/score": ev["score_mean"],
+                            "eval/return": ev["return_mean"],
+                        }
+                    )
+                    if hooks.on_eval:
+                        hooks.on_eval(self.env_step, last_eval)
+                    while self.next_eval <= self.env_step:
+                        self.next_eval += self.rl.eval_every
+                if self.env_step >= self.next_checkpoint:
+                    while self.next_checkpoint <= self.env_step:
+                        self.next_checkpoint += self.rl.checkpoint_every
+                    self.checkpoint()
+                if self.env_step - file_start >= self.rl.log_rotate_steps:
+                    mcap.close()
+                    mcap = self._open_log()
+                    file_start = self.env_step
+                if hooks.should_stop():
+                    stopped = True
+                    break
+            ckpt = self.checkpoint()
+        finally:
+            metrics.close()
+            mcap.close()
+        elapsed = time.perf_counter() - t0
+        summary = {
+            "kind": "train",
+            "finished": not stopped and self.env_step >= total_steps,
+            "stopped_early": stopped,
+            "step": self.env_step,
+            "total_steps": total_steps,
+            "episodes": self.episodes,
+            "updates": self.updates,
+            "score_recent_mean": float(np.mean(self.recent_scores)) if self.recent_scores else None,
+            "eval": last_eval,
+            "checkpoint": str(ckpt),
+            "pretrained": self.pretrained_path,
+            "seconds": elapsed,
+            "env_steps_per_s": (self.env_step - s0) / max(elapsed, 1e-9),
+            "ended_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        }
+        atomic_write_json(self.run / SUMMARY_FILE, summary)
+        return summary

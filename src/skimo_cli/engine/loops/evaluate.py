@@ -1,0 +1,138 @@
+"""Evaluation episodes: no exploration noise (CEM without noise, pi^L deterministic).
+
+:func:`run_episodes` is shared by the periodic evaluation of the training loop and by
+``skimo eval``; the latter can also render every frame offscreen into MP4 videos and MCAP.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from skimo_cli.engine.agent import SkiMoAgent
+from skimo_cli.envs.factory import env_spec
+
+
+def run_episodes(
+    agent: SkiMoAgent,
+    env: Any,
+    preset: Any,
+    episodes: int,
+    *,
+    seed: int,
+    generator: torch.Generator,
+    schedule_step: int,
+    on_step: Callable[[int, int, np.ndarray, np.ndarray, float, bool, np.ndarray], None]
+    | None = None,
+) -> list[dict[str, Any]]:
+    """Run ``episodes`` evaluation episodes (episode i reset with ``seed + i``).
+
+    ``on_step(episode, t, obs, action, reward, done, skill)`` is called after every env step.
+    Returns per-episode ``{"episode", "return", "score", "length", "success"}``.
+    """
+    spec = env_spec(preset)
+    big_h = preset.model.skill_horizon
+    warm = preset.cem.warm_start
+    results = []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        done, ret, t, prev_mean, info = False, 0.0, 0, None, {}
+        while not done:
+            z, prev_mean, _ = agent.choose_skill(
+                obs, env_step=preset.rl.warmup_steps, schedule_step=schedule_step,
+                prev_mean=prev_mean if warm else None, explore=False, generator=generator,
+            )  # fmt: skip
+            z_np = z.cpu().numpy()
+            for _ in range(big_h):
+                action = agent.act(obs, z)
+                obs, reward, terminated, truncated, info = env.step(action)
+                ret += float(reward)
+                done = bool(terminated or truncated)
+                if on_step is not None:
+                    on_step(i, t, obs, action, float(reward), done, z_np)
+                t += 1
+                if done:
+                    break
+        results.append(
+            {
+                "episode": i,
+                "return": ret,
+                "score": spec.score_scale * ret,
+                "length": t,
+                "success": bool(info.get("success", False)),
+            }
+        )
+    return results
+
+
+def summarize(results: list[dict[str, Any]], score_name: str) -> dict[str, Any]:
+    scores = np.array([r["score"] for r in results], dtype=float)
+    return {
+        "episodes": len(results),
+        score_name: float(scores.mean()),
+        "score_mean": float(scores.mean()),
+        "score_std": float(scores.std()),
+        "return_mean": float(np.mean([r["return"] for r in results])),
+        "length_mean": float(np.mean([r["length"] for r in results])),
+    }
+
+
+def compressed_image(
+    frame: np.ndarray, timestamp_ns: int, frame_id: str = "camera"
+) -> dict[str, Any]:
+    """A ``foxglove.CompressedImage`` JSON message (PNG, base64 data)."""
+    import imageio.v3 as iio
+
+    buf = io.BytesIO()
+    iio.imwrite(buf, frame, extension=".png")
+    return {
+        "timestamp": {"sec": timestamp_ns // 1_000_000_000, "nsec": timestamp_ns % 1_000_000_000},
+        "frame_id": frame_id,
+        "format": "png",
+        "data": base64.b64encode(buf.getvalue()).decode("ascii"),
+    }
+
+
+COMPRESSED_IMAGE_SCHEMA = {
+    "type": "object",
+    "title": "foxglove.CompressedImage",
+    "properties": {
+        "timestamp": {
+            "type": "object",
+            "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+        },
+        "frame_id": {"type": "string"},
+        "format": {"type": "string"},
+        "data": {"type": "string", "contentEncoding": "base64"},
+    },
+}
+
+
+class VideoWriter:
+    """MP4 through imageio-ffmpeg, written to a temporary name and renamed on close."""
+
+    def __init__(self, path: Path, fps: int) -> None:
+        import imageio.v2 as imageio
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = self.path.with_name(f".tmp-{self.path.name}")
+        self._writer = imageio.get_writer(
+            str(self.tmp), fps=fps, format="FFMPEG", codec="libx264", macro_block_size=1
+        )
+        self.frames = 0
+
+    def add(self, frame: np.ndarray) -> None:
+        self._writer.append_data(frame)
+        self.frames += 1
+
+    def close(self) -> Path:
+        self._writer.close()
+        self.tmp.replace(self.path)
+        return self.path

@@ -1,0 +1,340 @@
+"""Downstream-RL losses: model loss (Eq. 6), actor loss (Eq. 7), alpha loss (algorithm.md §3).
+
+Pure: every function reads the networks, draws every random number from ``generator`` and
+returns ``(loss, metrics)``; none steps an optimiser or mutates a module. ``RLLearner``
+(``rl_learner.py``) owns the optimisers and the schedule.
+
+Batch (B sequences of N skills; N = ``cfg.planning_horizon``):
+``obs`` [B, N+1, obs_dim] (raw s_0..s_N), ``skills`` [B, N, Z] (stored z_t), ``rewards`` [B, N]
+(summed H-step skill rewards r_t), ``dones`` [B, N] (float 0/1; timeouts count as terminal).
+
+Latents (:func:`encode_batch`): h_t = E_psi(s_t) with gradient (t = 0..N), h-_t = E^-(s_t)
+(t = 1..N) and h^p_t = E_frozen(s_t) (t = 0..N), both without gradient.
+
+**Model loss** (§3.2), rho^t weights, t = 0..N-1, z^_0 = h_0, z^_{t+1} = D(z^_t, z_t):
+
+    y_t = r_t + gamma (1 - d_t) [min_i Q-_i(h_{t+1}, a') - alpha clip(KL(pi || p_frozen))]
+          a' ~ pi(.|sg h_{t+1}) (rsample, online encoder), all under no-grad; the KL term only
+          with ``prior_reg_critic``
+    C   = sum_t rho^t mean_d (z^_{t+1} - h-_{t+1})^2
+    Rl  = sum_t rho^t (R(z^_t, z_t) - r_t)^2          [+ sum_t (R(h_t, z_t) - r_t)^2]
+    V   = sum_t rho^t sum_i (Q_i(z^_t, z_t) - y_t)^2  [+ sum_t sum_i (Q_i(h_t, z_t) - y_t)^2]
+    L   = mean_B[lambda_L min(C, 1e5) + w_R min(Rl, 1e5) + lambda_Q min(V, 1e5)], gradient x 1/N
+
+The bracketed unweighted encoded-state terms and w_R = 0.5 lambda_R are ``reward_value_terms
+= "official"``; ``"paper"`` has the rho-weighted rollout terms only and w_R = lambda_R.
+The gradient reaches E_psi, D, R and Q only (E_psi via z^_0 = h_0 and h_t; the TD target and
+h-_t carry none).
+
+**Actor loss** (§3.3), on h_t = sg(E_psi(s_t)) (the encodings computed *before* the model
+step when the learner passes its latents):
+
+    L_Q  = clip(-sum_t rho^t mean_B min_i Q_i(h^_t, a_t), +-1e5)
+    L_KL = clip(alpha sum_t rho^t mean_B clip(KL(pi(.|h_t) || p_frozen(.|h^p_t)), +-100), +-1e5)
+    L    = L_Q (grad x 1/N) + L_KL (grad x 1/N)
+
+* ``actor_objective = "imagined"`` (paper, Eq. 7 / Algorithm 3): h^_0 = h_0,
+  a_t ~ pi(.|h^_t) (rsample), h^_{t+1} = D(h^_t, a_t).
+* ``actor_objective = "h0"`` (official code's quirk): h^_t = h_0 for every t, a_t ~ pi(.|h_0)
+  drawn independently for each t; no imagined rollout.
+
+*Decision: the policy gradient flows through D.* In the imagined rollout h^_{t+1} is a function
+of a_0..a_t, so the gradient of Q(h^_t, a_t) reaches pi both through a_t and through the
+states it led to (pathwise, as in SVG/Dreamer-style imagination), which is the objective
+Eq. 7 writes. D and Q are evaluated with *detached parameters* (``torch.func.functional_call``
+on ``.detach()`` views), so no gradient ever reaches the model's parameters: they cannot be
+changed by the actor step, and no stray ``.grad`` is left on them. The KL term uses the
+ground-truth encodings h_t (p_frozen needs a real state for its own encoder).
+
+**Alpha loss** (§3.4): ``exp(log_alpha) * (delta - sg(mean_t KL_t))``: alpha grows when the
+policy-to-prior KL exceeds the target divergence delta and shrinks below it.
+
+Randomness contract (tests reproduce it): ``model_loss`` draws one [B, N, Z] normal for a'
+(then, with ``prior_reg_critic``, the [K, B, N, Z] KL samples); ``actor_loss`` draws one
+[N, B, Z] normal for a_t (slice t at step t) and then the [K, B, N, Z] KL samples
+(K = ``model.config.kl_samples``). All draws are on the generator's device.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+from torch.func import functional_call
+
+from skimo_cli.engine.distributions import TanhNormal, mc_kl, standard_normal
+from skimo_cli.engine.losses import scale_grad
+from skimo_cli.engine.skills import SkillPrior
+from skimo_cli.engine.world_model import SkiMoModel, StateEncoder
+from skimo_cli.presets.schema import RLConfig
+
+LOSS_CLAMP = 1e5  # per-sample clamp of C, Rl, V and of the two actor parts (§3.2, §3.3)
+OFFICIAL_REWARD_FACTOR = 0.5  # the official code's hard-coded extra 0.5 on lambda_R (§8 #7)
+
+
+class FrozenPrior(nn.Module):
+    """p_frozen: frozen copies of the pretrained E_psi and p_theta (never optimised, no grad).
+
+    ``encode(s)`` takes *preprocessed* observations [..., obs_dim] -> h^p [..., d_h];
+    ``forward(h^p)`` -> TanhNormal [..., Z].
+    """
+
+    def __init__(self, encoder: StateEncoder, prior: SkillPrior) -> None:
+        super().__init__()
+        self.encoder, self.prior = encoder, prior
+        self.requires_grad_(False)
+
+    @torch.no_grad()
+    def encode(self, s: Tensor) -> Tensor:
+        return self.encoder(s)
+
+    @torch.no_grad()
+    def forward(self, h: Tensor) -> TanhNormal:
+        return self.prior(h)
+
+
+@dataclass(frozen=True)
+class RLNets:
+    """The networks the downstream losses read.
+
+    ``model``: the SkiMoModel (``world`` = E, D, R, Q; ``target`` = E^-; ``preprocess``);
+    ``policy``: pi_phi (h -> TanhNormal over z); ``frozen``: p_frozen.
+    """
+
+    model: SkiMoModel
+    policy: SkillPrior
+    frozen: FrozenPrior
+
+
+class RLLatents(NamedTuple):
+    """Encodings of a batch's N+1 states (see module docstring)."""
+
+    h: Tensor  # E_psi(s_t), t = 0..N: [B, N+1, d_h] (with gradient unless detached)
+    h_target: Tensor  # E^-(s_t), t = 1..N: [B, N, d_h], no gradient
+    h_prior: Tensor  # E_frozen(s_t), t = 0..N: [B, N+1, d_h], no gradient
+
+    def detach(self) -> RLLatents:
+        return RLLatents(self.h.detach(), self.h_target, self.h_prior)
+
+
+def check_batch(batch: dict[str, Tensor], cfg: RLConfig, skill_dim: int) -> int:
+    """Validate the shapes of a downstream batch; returns N."""
+    obs, skills = batch["obs"], batch["skills"]
+    rewards, dones = batch["rewards"], batch["dones"]
+    if obs.dim() != 3 or skills.dim() != 3:
+        raise ValueError(
+            f"batch['obs'] must be [B, N+1, obs_dim] and batch['skills'] [B, N, Z] "
+            f"(got {tuple(obs.shape)} and {tuple(skills.shape)})"
+        )
+    b, n = skills.shape[:2]
+    if (
+        obs.shape[:2] != (b, n + 1)
+        or skills.shape[2] != skill_dim
+        or rewards.shape != (b, n)
+        or dones.shape != (b, n)
+    ):
+        raise ValueError(
+            f"a batch of B sequences of N skills needs obs [B, N+1, .], "
+            f"skills [B, N, {skill_dim}], "
+            f"rewards [B, N], dones [B, N] (got {tuple(obs.shape)}, {tuple(skills.shape)}, "
+            f"{tuple(rewards.shape)}, {tuple(dones.shape)})"
+        )
+    if n != cfg.planning_horizon:
+        raise ValueError(
+            f"batch has N={n} skills per sequence, rl.planning_horizon={cfg.planning_horizon}"
+        )
+    return n
+
+
+def encode_batch(nets: RLNets, obs: Tensor) -> RLLatents:
+    """obs [B, N+1, obs_dim] -> h (with gradient where E_psi trains), h^- and h^p (no grad)."""
+    model = nets.model
+    s = model.preprocess(obs)
+    h = model.world.encode(s)
+    with torch.no_grad():
+        h_target = model.target.encode(s[:, 1:])
+        h_prior = nets.frozen.encode(s)
+    return RLLatents(h, h_target, h_prior)
+
+
+def _rho_weights(rho: float, n: int, like: Tensor) -> Tensor:
+    return rho ** torch.arange(n, dtype=like.dtype, device=like.device)  # [N]
+
+
+def _kl_to_prior(
+    nets: RLNets, pi: TanhNormal, h_prior: Tensor, generator: torch.Generator
+) -> Tensor:
+    """clip(MC-KL(pi || p_frozen(.|h^p)), +-max_divergence): [...]."""
+    mcfg = nets.model.config
+    return mc_kl(
+        pi,
+        nets.frozen(h_prior),
+        mcfg.kl_samples,
+        generator,
+        max_divergence=mcfg.max_divergence,
+    )
+
+
+def model_loss(
+    nets: RLNets,
+    batch: dict[str, Tensor],
+    cfg: RLConfig,
+    alpha: float | Tensor,
+    generator: torch.Generator,
+    *,
+    latents: RLLatents | None = None,
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """Eq. 6 on one batch (algorithm.md §3.2); see the module docstring.
+
+    ``alpha`` (float or 0-dim tensor, treated as a constant) is used only with
+    ``cfg.prior_reg_critic``. ``latents``: precomputed :func:`encode_batch` output (``h`` with
+    gradient); computed here when None. Returns the loss (gradient scaled by 1/N) and
+    detached scalar metrics.
+    """
+    model = nets.model
+    world, target = model.world, model.target
+    n = check_batch(batch, cfg, model.skill_dim)
+    skills, rewards, dones = batch["skills"], batch["rewards"], batch["dones"]
+    lat = encode_batch(nets, batch["obs"]) if latents is None else latents
+    h = lat.h  # [B, N+1, d_h]
+    rho_t = _rho_weights(cfg.rho, n, h)
+
+    # TD targets y_t, no gradient: a' ~ pi(.|h_{t+1}) from the *online* encoder, target twin Q.
+    with torch.no_grad():
+        h_next = h[:, 1:].detach()  # [B, N, d_h]
+        pi_next = nets.policy(h_next)
+        a_next = pi_next.transform(standard_normal(pi_next.loc.shape, generator, h))
+        bootstrap = target.Q(h_next, a_next).amin(0)  # [B, N]
+        if cfg.prior_reg_critic:
+            alpha_c = alpha.detach() if isinstance(alpha, Tensor) else alpha
+            bootstrap = bootstrap - alpha_c * _kl_to_prior(
+                nets, pi_next, lat.h_prior[:, 1:], generator
+            )
+        y = rewards + cfg.gamma * (1.0 - dones) * bootstrap  # [B, N]
+
+    # Latent rollout with the stored skills: z^_0 = h_0, z^_{t+1} = D(z^_t, z_t).
+    z_hat, rollout = h[:, 0], []
+    for t in range(n):
+        z_hat = world.next(z_hat, skills[:, t])
+        rollout.append(z_hat)
+    h_roll = torch.stack(rollout, dim=1)  # z^_1..z^_N: [B, N, d_h]
+    consistency = ((h_roll - lat.h_target).square().mean(-1) * rho_t).sum(-1)  # [B]
+
+    # R and Q on the rollout states z^_0..z^_{N-1} (and on h_0..h_{N-1} for "official"), one call.
+    inputs = torch.cat([h[:, :1], h_roll[:, :-1]], dim=1)  # [B, N, d_h]
+    official = cfg.reward_value_terms == "official"
+    if official:
+        inputs = torch.cat([inputs, h[:, :n]], dim=1)  # [B, 2N, d_h]
+        z_in = torch.cat([skills, skills], dim=1)
+    else:
+        z_in = skills
+    r_err = (world.predict_reward(inputs, z_in) - rewards.repeat(1, 1 + official)).square()
+    q_pred = world.Q(inputs, z_in)  # [2, B, N or 2N]
+    q_err = (q_pred - y.repeat(1, 1 + official)).square().sum(0)  # [B, N or 2N]
+    reward_loss = (r_err[:, :n] * rho_t).sum(-1)  # [B]
+    value_loss = (q_err[:, :n] * rho_t).sum(-1)
+    if official:
+        reward_loss = reward_loss + r_err[:, n:].sum(-1)
+        value_loss = value_loss + q_err[:, n:].sum(-1)
+    reward_w = cfg.reward_coef * (OFFICIAL_REWARD_FACTOR if official else 1.0)
+
+    total = (
+        cfg.consistency_coef * consistency.clamp(max=LOSS_CLAMP)
+        + reward_w * reward_loss.clamp(max=LOSS_CLAMP)
+        + cfg.value_coef * value_loss.clamp(max=LOSS_CLAMP)
+    ).mean()
+    loss = scale_grad(total, 1.0 / n)
+    metrics = {
+        "model/loss": total,
+        "model/consistency": consistency.mean(),
+        "model/reward": reward_loss.mean(),
+        "model/value": value_loss.mean(),
+        "model/q": q_pred[..., :n].mean(),
+        "model/td_target": y.mean(),
+    }
+    return loss, {k: v.detach() for k, v in metrics.items()}
+
+
+def _detached_params(module: nn.Module) -> dict[str, Tensor]:
+    return {k: v.detach() for k, v in module.named_parameters()}
+
+
+def actor_loss(
+    nets: RLNets,
+    batch: dict[str, Tensor],
+    cfg: RLConfig,
+    alpha: float | Tensor,
+    generator: torch.Generator,
+    *,
+    latents: RLLatents | None = None,
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """Eq. 7 on one batch (algorithm.md §3.3); see the module docstring.
+
+    ``alpha`` is a constant here (detached). ``latents``: the :func:`encode_batch` output of the
+    model step (only sg(h) is used); recomputed from the current encoder when None. Only
+    ``batch["obs"]`` is read (its shape is checked with the rest). The gradient reaches pi_phi
+    only. Metrics include ``actor/kl`` = mean_t KL_t (for the alpha loss).
+    """
+    model = nets.model
+    n = check_batch(batch, cfg, model.skill_dim)
+    if latents is None:
+        with torch.no_grad():
+            latents = encode_batch(nets, batch["obs"])
+    h = latents.h.detach()[:, :n]  # h_0..h_{N-1}: [B, N, d_h]
+    b, z_dim = h.shape[0], model.skill_dim
+    rho_t = _rho_weights(cfg.rho, n, h)
+    alpha_c = alpha.detach() if isinstance(alpha, Tensor) else alpha
+
+    pi = nets.policy(h)  # pi(.|h_t): [B, N, Z]
+    pi0 = TanhNormal(pi.loc[:, 0], pi.scale[:, 0])  # pi(.|h_0): [B, Z]
+    noise = standard_normal((n, b, z_dim), generator, h)  # slice t: the noise of a_t
+    critic = model.world.critic
+    critic_params = _detached_params(critic)
+    if cfg.actor_objective == "h0":
+        states = h[:, 0].expand(n, *h[:, 0].shape)  # [N, B, d_h]
+        actions = pi0.transform(noise)  # N independent draws from pi(.|h_0)
+    elif cfg.actor_objective == "imagined":
+        dynamics = model.world.dynamics
+        dyn_params = _detached_params(dynamics)
+        h_hat, dist = h[:, 0], pi0
+        state_list, action_list = [], []
+        for t in range(n):
+            if t > 0:
+                dist = nets.policy(h_hat)
+            a = dist.transform(noise[t])
+            state_list.append(h_hat)
+            action_list.append(a)
+            if t < n - 1:  # gradient flows through D into earlier actions; D's params detached
+                h_hat = functional_call(dynamics, dyn_params, (h_hat, a))
+        states, actions = torch.stack(state_list), torch.stack(action_list)  # [N, B, .]
+    else:
+        raise ValueError(f"unknown actor_objective {cfg.actor_objective!r}")
+    q = functional_call(critic, critic_params, (torch.cat([states, actions], dim=-1),))
+    q_t = q.amin(0).mean(-1)  # [N]: mean_B min_i Q_i(h^_t, a_t)
+    q_loss = (-(rho_t * q_t).sum()).clamp(-LOSS_CLAMP, LOSS_CLAMP)
+
+    kl_t = _kl_to_prior(nets, pi, latents.h_prior[:, :n], generator).mean(0)  # [N]
+    kl_loss = (alpha_c * (rho_t * kl_t).sum()).clamp(-LOSS_CLAMP, LOSS_CLAMP)
+    loss = scale_grad(q_loss, 1.0 / n) + scale_grad(kl_loss, 1.0 / n)
+    metrics = {
+        "actor/loss": q_loss + kl_loss,
+        "actor/q_loss": q_loss,
+        "actor/kl_loss": kl_loss,
+        "actor/q": q_t.mean(),
+        "actor/kl": kl_t.mean(),
+        "actor/std": pi.scale.mean(),
+    }
+    return loss, {k: v.detach() for k, v in metrics.items()}
+
+
+def alpha_loss(
+    log_alpha: Tensor, kl_mean: Tensor | float, target_divergence: float
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """exp(log_alpha) * (delta - sg(kl_mean)) (algorithm.md §3.4): minimising it raises alpha
+    when the KL exceeds delta and lowers it below. Returns (loss, metrics)."""
+    kl = kl_mean.detach() if isinstance(kl_mean, Tensor) else torch.tensor(float(kl_mean))
+    alpha = log_alpha.exp()
+    loss = alpha * (target_divergence - kl.to(alpha))
+    return loss, {"alpha/loss": loss.detach(), "alpha/value": alpha.detach()}

@@ -1,0 +1,66 @@
+"""The one place that builds an environment from a preset (``gym.make``).
+
+The preset is never mutated: facts the caller needs (dimensions, episode length, the metric
+that counts as the task score) come back in :class:`EnvSpec`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from skimo_cli.errors import EnvironmentSetupError
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    gym_id: str
+    obs_dim: int
+    action_dim: int
+    episode_length: int
+    score_name: str  # "success" (Maze) or "subtasks" (Kitchen, CALVIN)
+    score_scale: float  # episode return x score_scale = score (Maze: 1/100)
+
+
+def env_spec(preset: Any) -> EnvSpec:
+    env = preset.env
+    maze = env.kind == "maze"
+    return EnvSpec(
+        gym_id=env.gym_id,
+        obs_dim=env.obs_dim,
+        action_dim=env.action_dim,
+        episode_length=env.episode_length,
+        score_name="success" if maze else "subtasks",
+        score_scale=0.01 if maze else 1.0,
+    )
+
+
+def make_env(preset: Any, *, render_mode: str | None = None, render_size: int | None = None) -> Any:
+    """``gym.make(preset.env.gym_id)`` with the preset's episode length and render settings."""
+    import gymnasium as gym
+
+    import skimo_cli.envs  # noqa: F401  (registers the ids, selects MUJOCO_GL first)
+
+    env_cfg = preset.env
+    kwargs: dict[str, Any] = {}
+    if render_mode is not None:
+        kwargs["render_mode"] = render_mode
+        if render_size is not None:
+            kwargs["width"] = kwargs["height"] = render_size
+    if env_cfg.gym_id not in gym.registry:
+        raise EnvironmentSetupError(
+            f"environment {env_cfg.gym_id} is not available in this installation "
+            f"(preset '{preset.name}'); see docs/install.md"
+        )
+    try:
+        env = gym.make(env_cfg.gym_id, max_episode_steps=env_cfg.episode_length, **kwargs)
+    except TypeError as e:
+        raise EnvironmentSetupError(f"cannot build {env_cfg.gym_id}: {e}") from None
+    if hasattr(env.unwrapped, "max_episode_steps"):
+        env.unwrapped.max_episode_steps = env_cfg.episode_length  # its own limit follows the preset
+    space = env.observation_space.shape
+    if space is None or space[-1] != env_cfg.obs_dim:
+        raise EnvironmentSetupError(
+            f"{env_cfg.gym_id} observes {space}, but preset '{preset.name}' says obs_dim {env_cfg.obs_dim}"
+        )
+    return env
