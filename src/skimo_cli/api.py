@@ -307,12 +307,12 @@ def load_pretrained(path: Path, preset: Any) -> dict[str, Any]:
     ckpt = load_checkpoint(path, kind="pretrain")
     theirs = ckpt["preset"]
     ours = preset.model_dump(mode="json")
-    problems = diff_presets(theirs.get("model", {}), ours["model"], "model.")
-    for key in ("obs_dim", "action_dim", "dataset"):
-        if theirs.get("env", {}).get(key) != ours["env"][key]:
-            problems.append(
-                f"env.{key}: {theirs.get('env', {}).get(key)!r} != {ours['env'][key]!r}"
-            )
+    problems = [
+        f"env.{key}: {theirs.get('env', {}).get(key)!r} != {ours['env'][key]!r}"
+        for key in ("obs_dim", "action_dim", "dataset")
+        if theirs.get("env", {}).get(key) != ours["env"][key]
+    ]
+    problems += diff_presets(theirs.get("model", {}), ours["model"], "model.")
     if problems:
         raise CheckpointError(
             f"{ckpt['path']} was pre-trained with another preset ({theirs.get('name')}): "

@@ -285,7 +285,16 @@ def test_ctrl_c_stops_cleanly_with_final_checkpoint(tmp_path, data_root):
     import time
 
     env = {**os.environ, "SKIMO_DATA_DIR": str(data_root), "SKIMO_RUNS_DIR": str(tmp_path / "runs")}
-    cmd = [sys.executable, "-m", "skimo_cli.cli.app", "pretrain", *TINY, "--steps", "100000", "--json"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "skimo_cli.cli.app",
+        "pretrain",
+        *TINY,
+        "--steps",
+        "100000",
+        "--json",
+    ]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120

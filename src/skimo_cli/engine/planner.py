@@ -51,6 +51,7 @@ synchronises with the host: no ``.item()``, no branching on tensor values.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
@@ -394,11 +395,12 @@ def _fusable(heads: SkiMoHeads) -> bool:
     )
 
 
-def _act_(name: str, x: Tensor, tmp: Tensor, zero: Tensor) -> None:
-    """In-place activation of x (any strides); tmp: a scratch tensor of x's shape."""
+def _act_(name: str, x: Tensor, tmp: Tensor, consts: tuple[Tensor, Tensor]) -> None:
+    """In-place activation of x (any strides); tmp: scratch of x's shape; consts: 0-dim
+    (0, 1) tensors (a Python scalar operand costs an extra conversion op per call)."""
     if name == "elu":  # clamp(x, 0, e^x - 1) = ELU(x): e^x - 1 >= x, and <= 0 iff x <= 0
-        torch.exp(x, out=tmp).sub_(1.0)
-        torch.clamp(x, min=zero, max=tmp, out=x)
+        torch.exp(x, out=tmp).sub_(consts[1])
+        torch.clamp(x, min=consts[0], max=tmp, out=x)
     elif name == "relu":
         x.relu_()
     else:
@@ -488,7 +490,10 @@ class _FusedEvaluator:
         ]
         self.w_last_d = _aug(dyn.layers[-1].weight, dyn.layers[-1].bias)  # [d_h, u+1]
         self.w_last_r = _aug(rew.layers[-1].weight[0], rew.layers[-1].bias[0, 0])  # [1, u+1]
-        ln_r = (rew.ln_weight[0, 0][:, None], rew.ln_bias[0, 0][:, None].expand(u, w).contiguous())
+        ln_r = (  # LayerNorm affine of R: [u, 1] (times sqrt(u)), [u, w]
+            rew.ln_weight[0, 0][:, None] * math.sqrt(u),
+            rew.ln_bias[0, 0][:, None].expand(u, w).contiguous(),
+        )
         self.w_pi = [_aug(lay.weight, lay.bias) for lay in pol.mlp.layers]  # [out, in+1]
         # Twin Q: both heads' first layers in one matmul (centred per head), hidden stacked.
         self.w1q = torch.cat(
@@ -499,7 +504,7 @@ class _FusedEvaluator:
             for lay in cri.layers
         ]  # [2, uq, uq+1] ..., the last [2, 1, uq+1]
         ln_q = (  # [2, uq, 1], [2, uq, w]
-            cri.ln_weight.transpose(1, 2),
+            cri.ln_weight.transpose(1, 2) * math.sqrt(uq),
             cri.ln_bias.transpose(1, 2).expand(2, uq, w).contiguous(),
         )
 
@@ -524,7 +529,8 @@ class _FusedEvaluator:
         self.rw = new(n, s)
         self.disc = torch.tensor(discounts, dtype=h0.dtype, device=h0.device)
         self.g, self.qmin = new(c), new(c)
-        self.zero = h0.new_zeros(())
+        self.consts = (h0.new_zeros(()), h0.new_ones(()))
+        self.ln_eps_r, self.ln_eps_q = h0.new_full((), u * LN_EPS), h0.new_full((), uq * LN_EPS)
         widths = {b - a for a, b in self.step_chunks + self.term_chunks}
         self.views = {}
         for k in widths:
@@ -538,25 +544,28 @@ class _FusedEvaluator:
                 "xs": [(x[:, :k], x[:d_h, :k], x[d_h + 1 :, :k]) for x in xs],
                 "st": st,
                 "tmp": tmp[:, :k],
-                "ln_r": (ln_r[0], ln_r[1][:, :k]),
+                "ln_r": (ln_r[0], ln_r[1][:, :k], self.ln_eps_r),
                 "p": [(b[:, :k], b[:up, :k]) for b in (pa, pb)],
                 "qy": (qy.view(2 * uq, w)[:, :k], qy[..., :k]),
                 "q": [(b[..., :k], b[:, :uq, :k]) for b in (qa, qb)],
-                "ln_q": (ln_q[0], ln_q[1][..., :k]),
+                "ln_q": (ln_q[0], ln_q[1][..., :k], self.ln_eps_q),
             }
 
     @staticmethod
-    def _layer_norm_tanh(y: Tensor, w: Tensor, b: Tensor, out: Tensor, scratch: Tensor) -> None:
-        """out = tanh(LN(y) * w + b), normalising over dim -2 of y [..., u, M] (y is centred:
-        its first layer has centred weights). w [..., u, 1], b [..., u, M]; scratch like y."""
+    def _layer_norm_tanh(
+        y: Tensor, w: Tensor, b: Tensor, eps: Tensor, out: Tensor, scratch: Tensor
+    ) -> None:
+        """out = tanh(LN(y) * w + b) over dim -2 of y [..., u, M], y already centred (its
+        layer has centred weights). LN(y) w = y w sqrt(u) / sqrt(sum y^2 + u eps): w [..., u, 1]
+        holds w sqrt(u) and eps = u * LN_EPS; b [..., u, M]; scratch like y."""
         torch.mul(y, y, out=scratch)
-        r = scratch.mean(-2, keepdim=True).add_(LN_EPS).rsqrt_()  # [..., 1, M]
+        r = scratch.sum(-2, keepdim=True).add_(eps).rsqrt_()  # [..., 1, M]
         torch.matmul(w, r, out=scratch)  # w r^T
         torch.addcmul(b, y, scratch, out=out).tanh_()
 
     def _steps(self, actions: Tensor, c0: int, c1: int) -> None:
         """Roll columns c0:c1 of the S samples through n steps: h_n -> t, r_j -> rw[j]."""
-        n, d_h, act, zero = self.n, self.d_h, self.act, self.zero
+        n, d_h, act, k01 = self.n, self.d_h, self.act, self.consts
         v = self.views[c1 - c0]
         v["z0"].copy_(actions[0, :, c0:c1])
         for j in range(n):  # h_{j+1} = D(h_j, a_j) and r_j = R(h_j, a_j)
@@ -571,26 +580,26 @@ class _FusedEvaluator:
                 h_next = self.t[:d_h, c0:c1]
             (cur, cur_h, cur_d1, cur_r1, cur_d, cur_r), nxt = v["st"]
             torch.mm(w1d, x, out=cur_d1)  # D layer 1
-            _act_(act, cur_d1, v["tmp"], zero)
+            _act_(act, cur_d1, v["tmp"], k01)
             torch.mm(w1r, x, out=v["tmp"])  # R layer 1 (centred) -> LayerNorm -> tanh
             self._layer_norm_tanh(v["tmp"], *v["ln_r"], out=cur_r1, scratch=nxt[3])
             for w in self.w_hid:  # D and R hidden layers, one bmm each
                 torch.bmm(w, cur, out=nxt[1])
-                _act_(act, nxt[1], cur_h, zero)
+                _act_(act, nxt[1], cur_h, k01)
                 (cur, cur_h, _, _, cur_d, cur_r), nxt = nxt, (cur, cur_h, cur_d1, cur_r1, cur_d, cur_r)
             torch.mm(self.w_last_d, cur_d, out=h_next)
             torch.mm(self.w_last_r, cur_r, out=self.rw[j : j + 1, c0:c1])
 
     def _terminal(self, eps_t: Tensor, c0: int, c1: int) -> None:
         """a_n ~ pi(.|h_n) with the given noise, then min_i Q_i(h_n, a_n) -> qmin[c0:c1]."""
-        d_h, act, p_act, zero = self.d_h, self.act, self.p_act, self.zero
+        d_h, act, p_act, k01 = self.d_h, self.act, self.p_act, self.consts
         v, t = self.views[c1 - c0], self.t
         (cur, cur_h), (nxt, nxt_h) = v["p"]
         torch.mm(self.w_pi[0], t[: d_h + 1, c0:c1], out=cur_h)
-        _act_(p_act, cur_h, nxt_h, zero)
+        _act_(p_act, cur_h, nxt_h, k01)
         for w in self.w_pi[1:-1]:
             torch.mm(w, cur, out=nxt_h)
-            _act_(p_act, nxt_h, cur_h, zero)
+            _act_(p_act, nxt_h, cur_h, k01)
             (cur, cur_h), (nxt, nxt_h) = (nxt, nxt_h), (cur, cur_h)
         raw = torch.mm(self.w_pi[-1], cur)  # [2Z, w]
         dist = self.head(raw.T)  # TanhNormal [w, Z]
@@ -602,7 +611,7 @@ class _FusedEvaluator:
         self._layer_norm_tanh(qy, *v["ln_q"], out=cur_h, scratch=nxt_h)
         for w in self.w_hid_q[:-1]:
             torch.bmm(w, cur, out=nxt_h)
-            _act_(act, nxt_h, cur_h, zero)
+            _act_(act, nxt_h, cur_h, k01)
             (cur, cur_h), (nxt, nxt_h) = (nxt, nxt_h), (cur, cur_h)
         q = torch.bmm(self.w_hid_q[-1], cur)  # [2, 1, w]
         torch.minimum(q[0, 0], q[1, 0], out=self.qmin[c0:c1])
