@@ -19,34 +19,36 @@ One call, step by step (§4 numbering):
    (1-m)*mu'; (g) sigma bounded per ``cfg.std_schedule``.
 5. The returned skill: ``cfg.action_selection`` (Algorithm 2 line 8 or the official elite draw).
 
-Random draws, in order, all from ``generator`` (on its device, then moved): the N_pi policy
-samples [N_pi, Z] per step j; per iteration the Gaussian noise [n, Z, N_sample] and the
-terminal policy noise [C, Z] (C = N_sample + N_pi); then the final selection's draws.
+Random draws, in order, all from ``generator`` (drawn on its device, then moved): the N_pi
+policy samples, [N_pi, Z] per step; per iteration the Gaussian noise [n, Z, N_sample] and the
+terminal policy noise [C, Z] (C = N_sample + N_pi); then the final selection's draws. Both
+evaluators below draw exactly these, so a plan depends only on the generator state.
 
-Layout: candidate sequences are held as ``actions [n, Z, C]`` with the candidate index last
-(the Gaussian samples first, then the policy trajectories), which is the layout of the fused
-evaluator below.
+Layout: candidate sequences are ``actions [n, Z, C]``, the candidate index last (Gaussian
+samples first, then the policy trajectories).
 
-Fast path (``PlannerModel.from_model``). The plan is ~11 GFLOP of small MLP matmuls (537 x 128
-x 128 per Linear), where eager PyTorch spends as much time on element-wise passes, bias adds
-and concatenations as on the matmuls. The fused evaluator computes the same values with:
+Two evaluators compute the returns of step 4b: ``_PlainEvaluator`` through the four callables
+of a :class:`PlannerModel` (any model, e.g. analytic test models), and ``_FusedEvaluator``,
+used when the model comes from :meth:`PlannerModel.from_model`, which computes the same values
+(to float rounding; tested) from packed copies of the SkiMo modules' weights. The plan is
+~11 GFLOP of small matmuls (537 x 128 x 128 per Linear at Maze sizes), and in eager PyTorch the
+element-wise passes, bias adds, concatenations and per-op overheads around them cost about as
+much as the matmuls. The fused evaluator therefore
 
-* **feature-major activations** [features + 1, candidates] whose last row is a constant 1, so
-  every bias is a column of the packed weight ``[W^T | b]`` and costs no extra pass, and every
-  layer writes its output straight into the next layer's input buffer (no ``torch.cat``);
-  the dynamics output lands in the h-rows of the next step's [h; 1; z] buffer;
-* D and R share their input [h_j; 1; z_j]; their hidden layers run as one ``bmm`` over the
-  stacked pair, as do the twin Q heads';
-* ELU in three in-place passes, ``clamp(x, 0, exp(x) - 1)`` (exact: e^x - 1 >= x);
-* LayerNorm of the Critic heads from *centred* first-layer weights (the matmul already outputs
-  x - mean(x)), so only the variance, one scale and the affine remain;
-* step 0 uses that all candidates share h_0: its first layer is (W_h h_0 + b) + W_z z_0;
-* the policy trajectories' D and R are not re-evaluated (step 2 above).
+* keeps activations feature-major, [features + 1, candidates], with a row of ones under each,
+  so every bias is a column of the packed weight [W^T | b] (no bias pass) and each layer writes
+  straight into the buffer the next one reads (no ``torch.cat``);
+* runs D's and R's first layers as one matmul on their shared input, and their hidden layers
+  (and the twin Q heads') as one ``bmm`` each;
+* composes D's last, linear layer into the next step's first layer, so the intermediate h_j
+  are never formed (h_n is), and uses at step 0 that all candidates share h_0;
+* computes LayerNorm from centred first-layer weights (the matmul yields x - mean x) and ELU in
+  three in-place passes, clamp(x, 0, e^x - 1);
+* evaluates the policy trajectories' D and R once per plan (step 2), not per iteration.
 
-Weights are packed from the live modules at every call (tens of microseconds), so a
-``PlannerModel`` may be built once and reused across updates. Values equal the modules'
-forward up to float rounding (tested against the plain path). Nothing inside the iterations
-synchronises with the host: no ``.item()``, no branching on tensor values.
+Everything is packed per call from the live parameters (~1.5 ms at Maze sizes), so a
+``PlannerModel`` can be built once and reused across updates. Nothing inside the iterations
+synchronises with the host: no ``.item()``, no branching on tensor values, no ``.cpu()``.
 """
 
 from __future__ import annotations
@@ -54,7 +56,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import torch
 from torch import Tensor
@@ -73,7 +75,6 @@ __all__ = [
     "warm_start_mean",
 ]
 
-CHUNK_COLUMNS = 256  # candidates per chunk of the fused evaluator (see _FusedEvaluator)
 LN_EPS = 1e-5  # nn.functional.layer_norm's default, as in the Critic heads
 
 # ------------------------------------------------------------------------------------------------
@@ -269,31 +270,22 @@ def cem_plan(
     c = s + p
     clamp = cfg.clamp
     lo, hi = std_bounds(cfg, schedule)
-    discounts = [gamma**j for j in range(n)]
 
-    # Step 2: the N_pi policy trajectories (fixed for the whole plan) with their partial returns.
-    actions = h0.new_empty(n, z_dim, c)  # [n, Z, C]: Gaussian samples, then policy sequences
-    h_n_pi = h0.new_empty(p, h0.shape[0])
-    ret_pi = h0.new_zeros(p)
-    if p:
-        h = h0.expand(p, -1)
-        for j in range(n):
-            a = model_fns.policy(h).rsample(generator)  # a_j ~ pi(.|h_j)  [P, Z]
-            ret_pi.add_(model_fns.reward(h, a), alpha=discounts[j])
-            h = model_fns.next(h, a)
-            actions[j, :, s:] = a.T
-        h_n_pi = h
     heads = getattr(model_fns, "fused", None)
     evaluator: _Evaluator
     if heads is not None:
-        evaluator = _FusedEvaluator(heads, h0, n, s, p, discounts, gamma**n)
+        evaluator = _FusedEvaluator(heads, h0, n, s, p, gamma)
     else:
-        evaluator = _PlainEvaluator(model_fns, h0, n, s, discounts, gamma**n)
+        evaluator = _PlainEvaluator(model_fns, h0, n, s, p, gamma)
+
+    # Step 2: the N_pi policy trajectories, fixed for the whole plan (their rewards and h_n
+    # are kept by the evaluator).
+    actions = h0.new_empty(n, z_dim, c)  # [n, Z, C]: Gaussian samples, then policy sequences
+    if p:
+        actions[:, :, s:] = evaluator.policy_rollouts(generator)
 
     # Step 3: initial sampling distribution.
-    mean = (
-        warm_start_mean(prev_mean, n, z_dim, h0) if cfg.warm_start else h0.new_zeros(n, z_dim)
-    )
+    mean = warm_start_mean(prev_mean, n, z_dim, h0) if cfg.warm_start else h0.new_zeros(n, z_dim)
     std = h0.new_full((n, z_dim), cfg.init_std)
 
     # Step 4 (Algorithm 2 lines 2-7).
@@ -301,7 +293,7 @@ def cem_plan(
     for _ in range(cfg.iterations):
         eps = standard_normal((n, z_dim, s), generator, h0)  # line 3: N(mu, sigma^2)
         torch.addcmul(mean[..., None], std[..., None], eps, out=gauss).clamp_(-clamp, clamp)
-        returns = evaluator.returns(actions, h_n_pi, ret_pi, generator)  # line 5, §4.4b
+        returns = evaluator.returns(actions, generator)  # line 5, §4.4b
         mean, std, elite_idx, elite_returns, w = cem_update(  # line 6, §4.4c-g
             actions,
             returns,
@@ -344,24 +336,43 @@ def cem_plan(
 
 
 class _Evaluator(Protocol):
-    def returns(
-        self, actions: Tensor, h_n_pi: Tensor, ret_pi: Tensor, generator: torch.Generator
-    ) -> Tensor: ...
+    def policy_rollouts(self, generator: torch.Generator) -> Tensor: ...
+
+    def returns(self, actions: Tensor, generator: torch.Generator) -> Tensor: ...
 
 
 class _PlainEvaluator:
-    """Through the four callables (any model; the reference for the fused path)."""
+    """Through the four callables (any model; the reference for the fused path).
 
-    def __init__(
-        self, fns: _Model, h0: Tensor, n: int, s: int, discounts: list[float], gamma_n: float
-    ) -> None:
-        self.fns, self.h0, self.n, self.s = fns, h0, n, s
-        self.discounts, self.gamma_n = discounts, gamma_n
+    policy_rollouts: N_pi trajectories a_j ~ pi(.|h_j), h_{j+1} = D(h_j, a_j) from h_0 (one
+    [N_pi, Z] draw per step), keeping their h_n and sum_j gamma^j R(h_j, a_j).
+    returns: G of all C candidates, the policy ones from what was kept.
+    """
 
-    def returns(
-        self, actions: Tensor, h_n_pi: Tensor, ret_pi: Tensor, generator: torch.Generator
-    ) -> Tensor:
-        """actions [n, Z, C], h_n_pi [P, d_h], ret_pi [P] -> G [C]."""
+    def __init__(self, fns: _Model, h0: Tensor, n: int, s: int, p: int, gamma: float) -> None:
+        self.fns, self.h0, self.n, self.s, self.p = fns, h0, n, s, p
+        self.discounts, self.gamma_n = [gamma**j for j in range(n)], gamma**n
+        self.h_n_pi = h0.new_empty(0, h0.shape[0])
+        self.ret_pi = h0.new_empty(0)
+
+    def policy_rollouts(self, generator: torch.Generator) -> Tensor:
+        """-> the N_pi skill sequences [n, Z, N_pi] (step 2)."""
+        fns = self.fns
+        h = self.h0.expand(self.p, -1)
+        hs, acts = [], []
+        for _ in range(self.n):
+            a = fns.policy(h).rsample(generator)  # a_j ~ pi(.|h_j)  [P, Z]
+            hs.append(h)
+            acts.append(a)
+            h = fns.next(h, a)  # h_{j+1} = D(h_j, a_j)
+        a_pi = torch.stack(acts)  # [n, P, Z]
+        r_pi = fns.reward(torch.stack(hs), a_pi)  # R(h_j, a_j), one batched call: [n, P]
+        self.h_n_pi = h
+        self.ret_pi = torch.as_tensor(self.discounts).to(r_pi) @ r_pi
+        return a_pi.transpose(1, 2)
+
+    def returns(self, actions: Tensor, generator: torch.Generator) -> Tensor:
+        """actions [n, Z, C] -> G [C] (§4.4b)."""
         fns, s = self.fns, self.s
         h = self.h0.expand(s, -1)
         g = self.h0.new_zeros(s)
@@ -369,9 +380,9 @@ class _PlainEvaluator:
             z = actions[j, :, :s].T  # [S, Z]
             g.add_(fns.reward(h, z), alpha=self.discounts[j])  # gamma^j R(h_j, a_j)
             h = fns.next(h, z)  # h_{j+1} = D(h_j, a_j)
-        h_n = torch.cat([h, h_n_pi]) if h_n_pi.shape[0] else h  # [C, d_h]
+        h_n = torch.cat([h, self.h_n_pi])  # [C, d_h]
         a_n = fns.policy(h_n).rsample(generator)  # a_n ~ pi(.|h_n), fresh: [C, Z]
-        g = torch.cat([g, ret_pi]) if ret_pi.shape[0] else g
+        g = torch.cat([g, self.ret_pi])
         return g.add_(fns.q_min(h_n, a_n), alpha=self.gamma_n)
 
 
@@ -381,7 +392,11 @@ def _fusable(heads: SkiMoHeads) -> bool:
     mlp = getattr(pol, "mlp", None)
     if mlp is None or not hasattr(pol, "head") or len(mlp.layers) < 2:
         return False
-    if heads.activation not in ("elu", "relu", "tanh") or mlp.activation not in ("elu", "relu", "tanh"):
+    if heads.activation not in ("elu", "relu", "tanh") or mlp.activation not in (
+        "elu",
+        "relu",
+        "tanh",
+    ):
         return False
     if dyn.activation != heads.activation or len(dyn.layers) < 2:
         return False
@@ -422,27 +437,53 @@ def _centred(w: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
     return w - w.mean(-1, keepdim=True), b - b.mean(-1, keepdim=True)
 
 
-def _splits(total: int, width: int) -> list[tuple[int, int]]:
-    """[0, total) in ceil(total / width) near-equal column ranges."""
-    k = max(1, -(-total // width))
-    edges = [total * i // k for i in range(k + 1)]
-    return list(zip(edges[:-1], edges[1:], strict=True))
+class _Stack(NamedTuple):
+    """Views of one [2, u + 1, M] buffer of stacked D / R activations (row u: ones)."""
+
+    full: Tensor  # [2, u+1, M]: the input of a stacked hidden layer
+    act: Tensor  # [2, u, M]: both heads' activations
+    d_act: Tensor  # [u, M]
+    r_act: Tensor  # [u, M]
+    d: Tensor  # [u+1, M]: D's activations with the ones row (input of D's last layer)
+    r: Tensor  # [u+1, M]: R's, the input of R's last layer
+    layer1: Tensor  # [2u+1, M]: rows [D_1; 1; R_1], the merged first layer's output
+
+    @classmethod
+    def of(cls, buf: Tensor) -> _Stack:
+        u, m = buf.shape[1] - 1, buf.shape[2]
+        first = buf.view(2 * (u + 1), m)[: 2 * u + 1]
+        return cls(buf, buf[:, :u], buf[0, :u], buf[1, :u], buf[0], buf[1], first)
+
+
+def _with_ones(like: Tensor, *shape: int) -> Tensor:
+    """An empty [..., rows, M] buffer whose last row is ones (the bias row)."""
+    buf = like.new_empty(shape)
+    buf[..., shape[-2] - 1, :] = 1.0
+    return buf
 
 
 class _FusedEvaluator:
-    """The SkiMo heads with packed weights and preallocated feature-major buffers.
+    """G for all candidates through the SkiMo modules' packed weights (same values as
+    :class:`_PlainEvaluator` up to float rounding).
 
-    Buffers (rows = features, columns = candidates; a row of ones under every activation, so
-    a packed weight [W^T | b] applies the bias): x0 [1 + Z, w] the step-0 input [1; z_0];
-    xs [2][d_h + 1 + Z, w] the step inputs [h_j; 1; z_j] (ping-pong); sa/sb [2, u + 1, w] the
-    D and R hidden activations, stacked; t [d_h + 1 + Z, C] the terminal input [h_n; 1; a_n];
-    pa/pb [u_pi + 1, w] pi's activations; qy [2, u_q, w] and qa/qb [2, u_q + 1, w] the twin Q
-    heads'. Element-wise scratch is the buffer a layer has just consumed.
+    Activations are feature-major [features (+1), candidates]: under every hidden activation
+    is a row of ones, so a packed weight [W^T | b] applies the bias inside the matmul, and
+    every layer writes into the buffer the next one reads. Per step j (S sample columns):
 
-    Candidates are processed in column chunks of at most ``chunk`` (each chunk through all n
-    steps, then the terminal by chunks), so that a chunk's activations and the weights stay
-    in the L2 cache: with all 512 columns at once the working set (~2.5 MB) overflows it and
-    the element-wise passes ran ~2x slower per element.
+    * layer 1 of D and of R (centred, for LayerNorm) as one matmul with rows [D_1; 1; R_1]
+      (the middle row reproduces the ones: 0*x + 1*1), whose output is the stacked buffer
+      [[D_1; 1], [R_1; 1]]. Step j >= 1 would read [h_j; 1; z_j] with h_j = W_L a + b_L, the
+      output of D's last, linear layer on the previous step's activations a, so that layer is
+      composed into it: layer 1 = [W_1h W_L | W_1h b_L + b_1] [a; 1] + W_1z z_j, and h_j is
+      never formed (D's last layer runs once, for h_n). Step 0 uses that all candidates
+      start at h_0: layer 1 = (W_1h h_0 + b_1) + W_1z z_0;
+    * ELU on D_1, LayerNorm + tanh on R_1, then D's and R's hidden layers as one bmm each;
+    * R's last layer -> r_j.
+
+    Terminal (all C columns): pi's MLP on [h_n; 1], a_n = tanh(loc + scale * eps), both Q
+    heads' first layers in one matmul on [h_n; 1; a_n], LayerNorm + tanh, stacked hidden
+    layers, min. Element-wise scratch is the buffer a layer has just consumed. (Splitting the
+    columns into L2-sized chunks was measured and did not help at these sizes.)
     """
 
     def __init__(
@@ -452,34 +493,31 @@ class _FusedEvaluator:
         n: int,
         s: int,
         p: int,
-        discounts: list[float],
-        gamma_n: float,
-        *,
-        chunk: int | None = None,
+        gamma: float,
     ) -> None:
-        self.n, self.s, self.p, self.gamma_n = n, s, p, gamma_n
+        self.n, self.s, self.p, self.gamma_n = n, s, p, gamma**n
         c = s + p
         d_h = h0.shape[0]
         dyn, rew, cri, pol = heads.dynamics, heads.reward, heads.critic, heads.policy
         self.act, self.p_act, self.head = heads.activation, pol.mlp.activation, pol.head
         u, uq, up = dyn.layers[0].out_dim, cri.hidden_dim, pol.mlp.layers[0].out_dim
         z = dyn.in_dim - d_h
-        self.d_h, self.u, self.uq, self.up, self.z_dim = d_h, u, uq, up, z
-        chunk = CHUNK_COLUMNS if chunk is None else chunk
-        self.step_chunks, self.term_chunks = _splits(s, chunk), _splits(c, chunk)
-        w = max(b - a for a, b in self.step_chunks + self.term_chunks)
-        new = h0.new_empty
+        self.d_h, self.z_dim = d_h, z
 
         # -- packed weights: copies of the live parameters, for this call only ----------------
         w1d = _aug_first(dyn.layers[0].weight, dyn.layers[0].bias, d_h)  # [u, d_h+1+Z]
         w1r = _aug_first(*_centred(rew.first.weight[0], rew.first.bias[0, 0]), d_h)
-        self.w1 = (w1d, w1r)
-        # Step 0: all candidates start at h_0, so layer 1 = (W_h h_0 + b) + W_z z_0 on [1; z_0].
+        ones_row = torch.zeros_like(w1d[:1])
+        ones_row[0, d_h] = 1.0
+        w1 = torch.cat([w1d, ones_row, w1r])  # [2u+1, d_h+1+Z] on [h; 1; z]
+        self.w1, self.u = w1, u
+        self.w1z = w1[:, d_h + 1 :].contiguous()  # [2u+1, Z]
         hrow = torch.cat([h0, h0.new_ones(1)])
-        self.w0 = tuple(
-            torch.cat([(m[:, : d_h + 1] @ hrow)[:, None], m[:, d_h + 1 :]], 1) for m in self.w1
-        )
-        self.w_hid = [  # D and R hidden layer i, stacked: [2, u, u+1]
+        self.w0 = torch.cat([(w1[:, : d_h + 1] @ hrow)[:, None], self.w1z], 1)  # on [1; z_0]
+        self.w_last_d = _aug(dyn.layers[-1].weight, dyn.layers[-1].bias)  # [d_h, u+1]
+        self.w_comp = w1[:, :d_h] @ self.w_last_d  # [2u+1, u+1] on [a; 1]: layer 1 after D
+        self.w_comp[:, -1] += w1[:, d_h]
+        self.w_hid = [  # D's and R's hidden layer i, stacked: [2, u, u+1]
             torch.stack(
                 [
                     _aug(dyn.layers[i].weight, dyn.layers[i].bias),
@@ -488,148 +526,159 @@ class _FusedEvaluator:
             )
             for i in range(1, len(dyn.layers) - 1)
         ]
-        self.w_last_d = _aug(dyn.layers[-1].weight, dyn.layers[-1].bias)  # [d_h, u+1]
         self.w_last_r = _aug(rew.layers[-1].weight[0], rew.layers[-1].bias[0, 0])  # [1, u+1]
-        ln_r = (  # LayerNorm affine of R: [u, 1] (times sqrt(u)), [u, w]
-            rew.ln_weight[0, 0][:, None] * math.sqrt(u),
-            rew.ln_bias[0, 0][:, None].expand(u, w).contiguous(),
-        )
         self.w_pi = [_aug(lay.weight, lay.bias) for lay in pol.mlp.layers]  # [out, in+1]
-        # Twin Q: both heads' first layers in one matmul (centred per head), hidden stacked.
-        self.w1q = torch.cat(
+        self.w1q = torch.cat(  # both Q heads' first layers, centred per head: [2uq, d_h+1+Z]
             [_aug_first(*_centred(cri.first.weight[e], cri.first.bias[e, 0]), d_h) for e in (0, 1)]
-        )  # [2 uq, d_h+1+Z]
-        self.w_hid_q = [
-            torch.stack([_aug(lay.weight[e], lay.bias[e, 0]) for e in (0, 1)])
-            for lay in cri.layers
-        ]  # [2, uq, uq+1] ..., the last [2, 1, uq+1]
-        ln_q = (  # [2, uq, 1], [2, uq, w]
-            cri.ln_weight.transpose(1, 2) * math.sqrt(uq),
-            cri.ln_bias.transpose(1, 2).expand(2, uq, w).contiguous(),
         )
+        self.w_hid_q = [  # [2, uq, uq+1] ..., the last [2, 1, uq+1]
+            torch.stack([_aug(lay.weight[e], lay.bias[e, 0]) for e in (0, 1)]) for lay in cri.layers
+        ]
+        # LayerNorm affine (w times sqrt(u), see _layer_norm_tanh; b expanded over columns).
+        self.ln_r = (
+            rew.ln_weight[0, 0][:, None] * math.sqrt(u),  # [u, 1]
+            rew.ln_bias[0, 0][:, None].expand(u, s).contiguous(),  # [u, S]
+            h0.new_full((), u * LN_EPS),
+        )
+        self.ln_q = (
+            cri.ln_weight.transpose(1, 2) * math.sqrt(uq),  # [2, uq, 1]
+            cri.ln_bias.transpose(1, 2).expand(2, uq, c).contiguous(),  # [2, uq, C]
+            h0.new_full((), uq * LN_EPS),
+        )
+        self.k01 = (h0.new_zeros(()), h0.new_ones(()))  # 0-dim operands: no scalar wrapping
 
-        # -- buffers and their views (built once: slicing costs ~1 us a call) ---------------
-        def with_ones(*shape: int) -> Tensor:
-            buf = new(*shape)
-            buf[..., shape[-2] - 1, :] = 1.0
-            return buf
-
-        x0 = new(1 + z, w)
-        x0[0] = 1.0
-        xs = [new(d_h + 1 + z, w) for _ in range(2)]
-        for x in xs:
-            x[d_h] = 1.0
-        sa, sb = with_ones(2, u + 1, w), with_ones(2, u + 1, w)
-        tmp = new(u, w)
-        pa, pb = with_ones(up + 1, w), with_ones(up + 1, w)
-        qy = new(2, uq, w)
-        qa, qb = with_ones(2, uq + 1, w), with_ones(2, uq + 1, w)
-        self.t = new(d_h + 1 + z, c)
-        self.t[d_h] = 1.0
-        self.rw = new(n, s)
-        self.disc = torch.tensor(discounts, dtype=h0.dtype, device=h0.device)
-        self.g, self.qmin = new(c), new(c)
-        self.consts = (h0.new_zeros(()), h0.new_ones(()))
-        self.ln_eps_r, self.ln_eps_q = h0.new_full((), u * LN_EPS), h0.new_full((), uq * LN_EPS)
-        widths = {b - a for a, b in self.step_chunks + self.term_chunks}
-        self.views = {}
-        for k in widths:
-            st = [
-                (b[..., :k], b[:, :u, :k], b[0, :u, :k], b[1, :u, :k], b[0, :, :k], b[1, :, :k])
-                for b in (sa, sb)
-            ]
-            self.views[k] = {
-                "x0": x0[:, :k],
-                "z0": x0[1:, :k],
-                "xs": [(x[:, :k], x[:d_h, :k], x[d_h + 1 :, :k]) for x in xs],
-                "st": st,
-                "tmp": tmp[:, :k],
-                "ln_r": (ln_r[0], ln_r[1][:, :k], self.ln_eps_r),
-                "p": [(b[:, :k], b[:up, :k]) for b in (pa, pb)],
-                "qy": (qy.view(2 * uq, w)[:, :k], qy[..., :k]),
-                "q": [(b[..., :k], b[:, :uq, :k]) for b in (qa, qb)],
-                "ln_q": (ln_q[0], ln_q[1][..., :k], self.ln_eps_q),
-            }
+        # -- buffers -----------------------------------------------------------------------------
+        new = h0.new_empty
+        self.x0 = new(1 + z, s)  # [1; z_0]
+        self.x0[0] = 1.0
+        self.st = [_Stack.of(_with_ones(h0, 2, u + 1, s)) for _ in range(2)]
+        self.tmp = new(u, s)
+        self.rw = new(n, s)  # r_j of the samples
+        self.ta = new(d_h + 1 + z, c)  # [h_n; 1; a_n] of every candidate
+        self.ta[d_h] = 1.0
+        self.t = self.ta[: d_h + 1]  # [h_n; 1]
+        self.p_buf = [_with_ones(h0, up + 1, c) for _ in range(2)]
+        self.qy = new(2, uq, c)
+        self.q_buf = [_with_ones(h0, 2, uq + 1, c) for _ in range(2)]
+        self.disc = torch.tensor([gamma**j for j in range(n)], dtype=h0.dtype, device=h0.device)
+        self.g = new(c)
+        self.ret_pi = new(p)
+        if p:  # the policy rollouts: [h_j; 1; a_j] of every step, D's and pi's activations
+            self.xr = new(d_h + 1 + z, n, p)
+            self.xr[:d_h, 0] = h0[:, None]
+            self.xr[d_h] = 1.0
+            self.d_buf = [_with_ones(h0, u + 1, p) for _ in range(2)]
+            self.pr_buf = [_with_ones(h0, up + 1, p) for _ in range(2)]
 
     @staticmethod
     def _layer_norm_tanh(
         y: Tensor, w: Tensor, b: Tensor, eps: Tensor, out: Tensor, scratch: Tensor
     ) -> None:
         """out = tanh(LN(y) * w + b) over dim -2 of y [..., u, M], y already centred (its
-        layer has centred weights). LN(y) w = y w sqrt(u) / sqrt(sum y^2 + u eps): w [..., u, 1]
-        holds w sqrt(u) and eps = u * LN_EPS; b [..., u, M]; scratch like y."""
+        layer has centred weights): LN(y) w = y (w sqrt(u)) / sqrt(sum y^2 + u eps); w holds
+        w sqrt(u) [..., u, 1], eps = u * LN_EPS, b [..., u, M]; out may be y."""
         torch.mul(y, y, out=scratch)
         r = scratch.sum(-2, keepdim=True).add_(eps).rsqrt_()  # [..., 1, M]
         torch.matmul(w, r, out=scratch)  # w r^T
         torch.addcmul(b, y, scratch, out=out).tanh_()
 
-    def _steps(self, actions: Tensor, c0: int, c1: int) -> None:
-        """Roll columns c0:c1 of the S samples through n steps: h_n -> t, r_j -> rw[j]."""
-        n, d_h, act, k01 = self.n, self.d_h, self.act, self.consts
-        v = self.views[c1 - c0]
-        v["z0"].copy_(actions[0, :, c0:c1])
-        for j in range(n):  # h_{j+1} = D(h_j, a_j) and r_j = R(h_j, a_j)
-            if j == 0:
-                x, (w1d, w1r) = v["x0"], self.w0
-            else:
-                x, (w1d, w1r) = v["xs"][j % 2][0], self.w1
-            if j < n - 1:
-                _, h_next, z_next = v["xs"][(j + 1) % 2]
-                z_next.copy_(actions[j + 1, :, c0:c1])
-            else:
-                h_next = self.t[:d_h, c0:c1]
-            (cur, cur_h, cur_d1, cur_r1, cur_d, cur_r), nxt = v["st"]
-            torch.mm(w1d, x, out=cur_d1)  # D layer 1
-            _act_(act, cur_d1, v["tmp"], k01)
-            torch.mm(w1r, x, out=v["tmp"])  # R layer 1 (centred) -> LayerNorm -> tanh
-            self._layer_norm_tanh(v["tmp"], *v["ln_r"], out=cur_r1, scratch=nxt[3])
-            for w in self.w_hid:  # D and R hidden layers, one bmm each
-                torch.bmm(w, cur, out=nxt[1])
-                _act_(act, nxt[1], cur_h, k01)
-                (cur, cur_h, _, _, cur_d, cur_r), nxt = nxt, (cur, cur_h, cur_d1, cur_r1, cur_d, cur_r)
-            torch.mm(self.w_last_d, cur_d, out=h_next)
-            torch.mm(self.w_last_r, cur_r, out=self.rw[j : j + 1, c0:c1])
-
-    def _terminal(self, eps_t: Tensor, c0: int, c1: int) -> None:
-        """a_n ~ pi(.|h_n) with the given noise, then min_i Q_i(h_n, a_n) -> qmin[c0:c1]."""
-        d_h, act, p_act, k01 = self.d_h, self.act, self.p_act, self.consts
-        v, t = self.views[c1 - c0], self.t
-        (cur, cur_h), (nxt, nxt_h) = v["p"]
-        torch.mm(self.w_pi[0], t[: d_h + 1, c0:c1], out=cur_h)
-        _act_(p_act, cur_h, nxt_h, k01)
+    def _pi_sample(self, x: Tensor, bufs: list[Tensor], out: Tensor, gen: torch.Generator) -> None:
+        """out [Z, M] = a ~ pi(.|h) by rsample, for x = [h; 1] [d_h+1, M] (noise [M, Z])."""
+        act, k01 = self.p_act, self.k01
+        cur, nxt = bufs
+        torch.mm(self.w_pi[0], x, out=cur[:-1])
+        _act_(act, cur[:-1], nxt[:-1], k01)
         for w in self.w_pi[1:-1]:
-            torch.mm(w, cur, out=nxt_h)
-            _act_(p_act, nxt_h, cur_h, k01)
-            (cur, cur_h), (nxt, nxt_h) = (nxt, nxt_h), (cur, cur_h)
-        raw = torch.mm(self.w_pi[-1], cur)  # [2Z, w]
-        dist = self.head(raw.T)  # TanhNormal [w, Z]
-        a_n = t[d_h + 1 :, c0:c1]
-        torch.addcmul(dist.loc.T, dist.scale.T, eps_t[:, c0:c1], out=a_n).tanh_()
-        qy2, qy = v["qy"]
-        torch.mm(self.w1q, t[:, c0:c1], out=qy2)
-        (cur, cur_h), (nxt, nxt_h) = v["q"]
-        self._layer_norm_tanh(qy, *v["ln_q"], out=cur_h, scratch=nxt_h)
-        for w in self.w_hid_q[:-1]:
-            torch.bmm(w, cur, out=nxt_h)
-            _act_(act, nxt_h, cur_h, k01)
-            (cur, cur_h), (nxt, nxt_h) = (nxt, nxt_h), (cur, cur_h)
-        q = torch.bmm(self.w_hid_q[-1], cur)  # [2, 1, w]
-        torch.minimum(q[0, 0], q[1, 0], out=self.qmin[c0:c1])
+            torch.mm(w, cur, out=nxt[:-1])
+            _act_(act, nxt[:-1], cur[:-1], k01)
+            cur, nxt = nxt, cur
+        dist = self.head(torch.mm(self.w_pi[-1], cur).T)  # TanhNormal [M, Z]
+        eps = standard_normal(tuple(dist.loc.shape), gen, x)
+        torch.addcmul(dist.loc.T, dist.scale.T, eps.T, out=out).tanh_()
 
-    def returns(
-        self, actions: Tensor, h_n_pi: Tensor, ret_pi: Tensor, generator: torch.Generator
-    ) -> Tensor:
-        """actions [n, Z, C], h_n_pi [P, d_h], ret_pi [P] -> G [C] (§4.4b)."""
-        s, d_h = self.s, self.d_h
-        if self.p:
-            self.t[:d_h, s:] = h_n_pi.T  # the policy rows' h_n (fixed)
-        for c0, c1 in self.step_chunks:
-            self._steps(actions, c0, c1)
-        # a_n ~ pi(.|h_n): one [C, Z] draw for all candidates, as the plain path's rsample.
-        eps = standard_normal((s + self.p, self.z_dim), generator, self.t)
-        for c0, c1 in self.term_chunks:
-            self._terminal(eps.T, c0, c1)
+    def _mlp_chain(self, x: Tensor, w1: Tensor, hid: list[Tensor], bufs: list[Tensor]) -> Tensor:
+        """D's first and hidden layers (ELU) on x [in+1, M] -> [u+1, M] activations + ones."""
+        act, k01 = self.act, self.k01
+        cur, nxt = bufs
+        torch.mm(w1, x, out=cur[:-1])
+        _act_(act, cur[:-1], nxt[:-1], k01)
+        for w in hid:
+            torch.mm(w, cur, out=nxt[:-1])
+            _act_(act, nxt[:-1], cur[:-1], k01)
+            cur, nxt = nxt, cur
+        return cur
+
+    def policy_rollouts(self, generator: torch.Generator) -> Tensor:
+        """-> the N_pi skill sequences [n, Z, N_pi] (step 2): a_j ~ pi(.|h_j) (one [N_pi, Z]
+        draw per step, as the plain path), h_{j+1} = D(h_j, a_j); keeps h_n and the returns."""
+        n, p, d_h, u = self.n, self.p, self.d_h, self.u
+        xr = self.xr
+        d_hid = [w[0] for w in self.w_hid]
+        for j in range(n):
+            x = xr[:, j]  # [h_j; 1; a_j]  [d_h+1+Z, P]
+            self._pi_sample(x[: d_h + 1], self.pr_buf, x[d_h + 1 :], generator)
+            a = self._mlp_chain(x, self.w1[:u], d_hid, self.d_buf)
+            h_next = xr[:d_h, j + 1] if j < n - 1 else self.t[:d_h, self.s :]
+            torch.mm(self.w_last_d, a, out=h_next)
+        # R(h_j, a_j) of all n*P pairs at once (the layout of the S-sample R chain, wider).
+        x_all = xr.view(xr.shape[0], n * p)
+        st = _Stack.of(_with_ones(xr, 2, u + 1, n * p))
+        tmp = xr.new_empty(u, n * p)
+        ln_b = self.ln_r[1][:, :1].expand(u, n * p)
+        torch.mm(self.w1[u + 1 :], x_all, out=st.r_act)
+        self._layer_norm_tanh(st.r_act, self.ln_r[0], ln_b, self.ln_r[2], st.r_act, tmp)
+        cur, nxt = st.r, _with_ones(xr, u + 1, n * p)
+        for w in self.w_hid:
+            torch.mm(w[1], cur, out=nxt[:-1])
+            _act_(self.act, nxt[:-1], cur[:-1], self.k01)
+            cur, nxt = nxt, cur
+        r = torch.mm(self.w_last_r, cur).view(n, p)
+        torch.mv(r.T, self.disc, out=self.ret_pi)
+        return xr[d_h + 1 :].transpose(0, 1)  # [n, Z, P]
+
+    def _steps(self, actions: Tensor) -> None:
+        """The S samples through n steps: r_j -> rw[j], h_n -> t[:d_h, :S]."""
+        act, k01, tmp, s = self.act, self.k01, self.tmp, self.s
+        nxt, cur = self.st
+        self.x0[1:] = actions[0, :, :s]
+        for j in range(self.n):  # h_{j+1} = D(h_j, a_j), r_j = R(h_j, a_j)
+            if j == 0:  # h_0 is shared by all candidates
+                torch.mm(self.w0, self.x0, out=nxt.layer1)
+            else:  # on [h_j; 1; z_j], h_j = D's last layer of `cur`, composed
+                torch.mm(self.w1z, actions[j, :, :s], out=nxt.layer1)
+                nxt.layer1.addmm_(self.w_comp, cur.d)
+            cur, nxt = nxt, cur
+            _act_(act, cur.d_act, tmp, k01)  # D: ELU
+            self._layer_norm_tanh(cur.r_act, *self.ln_r, out=cur.r_act, scratch=tmp)  # R
+            for w in self.w_hid:  # D's and R's hidden layers, one bmm each
+                torch.bmm(w, cur.full, out=nxt.act)
+                _act_(act, nxt.act, cur.act, k01)
+                cur, nxt = nxt, cur
+            torch.mm(self.w_last_r, cur.r, out=self.rw[j : j + 1])  # r_j
+        torch.mm(self.w_last_d, cur.d, out=self.t[: self.d_h, :s])  # h_n
+
+    def _terminal(self, generator: torch.Generator) -> Tensor:
+        """a_n ~ pi(.|h_n) (one [C, Z] noise draw, as the plain path's rsample), then
+        min_i Q_i(h_n, a_n): [C]."""
+        d_h, ta = self.d_h, self.ta
+        self._pi_sample(self.t, self.p_buf, ta[d_h + 1 :], generator)  # a_n
+        torch.mm(self.w1q, ta, out=self.qy.view(-1, ta.shape[1]))
+        cur, nxt = self.q_buf
+        self._layer_norm_tanh(self.qy, *self.ln_q, out=cur[:, :-1], scratch=nxt[:, :-1])
+        for w in self.w_hid_q[:-1]:
+            torch.bmm(w, cur, out=nxt[:, :-1])
+            _act_(self.act, nxt[:, :-1], cur[:, :-1], self.k01)
+            cur, nxt = nxt, cur
+        q = torch.bmm(self.w_hid_q[-1], cur)  # [2, 1, C]
+        return torch.minimum(q[0, 0], q[1, 0])
+
+    def returns(self, actions: Tensor, generator: torch.Generator) -> Tensor:
+        """actions [n, Z, C] -> G [C] (§4.4b); the policy columns' h_n and sum_j gamma^j r_j
+        come from :meth:`policy_rollouts`."""
+        s = self.s
+        self._steps(actions)
+        q = self._terminal(generator)
         g = self.g
         torch.mv(self.rw.T, self.disc, out=g[:s])  # sum_j gamma^j r_j
-        g[s:] = ret_pi
-        return g.add_(self.qmin, alpha=self.gamma_n)
+        g[s:] = self.ret_pi
+        return g.add_(q, alpha=self.gamma_n)

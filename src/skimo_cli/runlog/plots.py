@@ -60,3 +60,48 @@ def maze_real_vs_imagined_png(
     plt.close(fig)
     atomic_write_bytes(path, buf.getvalue())
     return path
+
+
+def metric_curves_png(
+    path: Path,
+    records: list[dict],
+    panels: list[tuple[str, list[str]]],
+    *,
+    x: str = "step",
+    title: str = "",
+) -> Path:
+    """One panel per ``(title, [metric, ...])`` with the train and val series of each metric
+    from ``metrics.jsonl`` records (train solid, val dashed)."""
+    plt = _figure()
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.2), dpi=110, squeeze=False)
+    for ax, (panel_title, keys) in zip(axes[0], panels, strict=True):
+        for key in keys:
+            for phase, style in (("train", "-"), ("val", "--")):
+                pts = [
+                    (r[x], r[key])
+                    for r in records
+                    if r.get("phase") == phase and isinstance(r.get(key), (int, float))
+                ]
+                if pts:
+                    xs, ys = zip(*pts, strict=True)
+                    ax.plot(xs, ys, style, lw=1.2, label=f"{key} ({phase})")
+        ax.set_title(panel_title, fontsize=9)
+        ax.set_xlabel(x)
+        ax.legend(fontsize=6)
+        ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+    return path
+
+
+PRETRAIN_PANELS = [
+    ("behaviour cloning", ["loss/bc"]),
+    ("consistency (latent)", ["loss/consistency"]),
+    ("KL terms", ["loss/prior_kl", "loss/encoder_kl"]),
+    ("open-loop error after N skills", ["pred/rmse_final", "pred/pos_error_final"]),
+]

@@ -35,7 +35,7 @@ from skimo_cli.engine.rl_learner import RLLearner
 from skimo_cli.envs.factory import env_spec, make_env
 from skimo_cli.errors import CheckpointError
 from skimo_cli.fsutil import atomic_write_json
-from skimo_cli.presets import Preset, preset_to_dict
+from skimo_cli.presets import Preset, preset_from_dict, preset_to_dict
 from skimo_cli.runlog.mcap_log import McapLog, line_strip_scene
 from skimo_cli.runlog.metrics import MetricsWriter
 from skimo_cli.runlog.rundir import CONFIG, read_manifest
@@ -128,7 +128,9 @@ class TrainRun:
 
     def _restore(self) -> None:
         ckpt = load_checkpoint(self.run, kind="train")
-        if ckpt["preset"] != preset_to_dict(self.preset):
+        if (
+            preset_from_dict(ckpt["preset"], source=ckpt["path"]) != self.preset
+        ):  # both through today's schema
             raise CheckpointError(
                 f"{ckpt['path']}: the checkpoint's preset differs from the run's config.yaml"
             )

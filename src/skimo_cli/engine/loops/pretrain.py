@@ -38,7 +38,7 @@ from skimo_cli.engine.replay import WindowSampler, rng_from_state, rng_state, sp
 from skimo_cli.engine.world_model import SkiMoModel, build_model
 from skimo_cli.errors import CheckpointError, DataError
 from skimo_cli.fsutil import atomic_write_json
-from skimo_cli.presets import Preset, preset_to_dict
+from skimo_cli.presets import Preset, preset_from_dict, preset_to_dict
 from skimo_cli.runlog.mcap_log import McapLog, line_strip_scene
 from skimo_cli.runlog.metrics import MetricsWriter
 from skimo_cli.runlog.rundir import CONFIG, read_manifest
@@ -190,7 +190,9 @@ class PretrainRun:
 
     def _restore(self) -> None:
         ckpt = load_checkpoint(self.run, kind="pretrain")
-        if ckpt["preset"] != preset_to_dict(self.preset):
+        if (
+            preset_from_dict(ckpt["preset"], source=ckpt["path"]) != self.preset
+        ):  # both through today's schema
             raise CheckpointError(
                 f"{ckpt['path']}: the checkpoint's preset differs from the run's config.yaml"
             )
@@ -297,6 +299,7 @@ class PretrainRun:
                     last_val, pred = self.validate()
                     metrics.write({"step": self.step, "phase": "val", **last_val})
                     self._log_validation(mcap, last_val, pred)
+                    self._plot_curves()
                     if hooks.on_validation:
                         hooks.on_validation(self.step, last_val)
                 if self.step % cfg.checkpoint_every == 0:
@@ -323,6 +326,15 @@ class PretrainRun:
         }
         atomic_write_json(self.run / SUMMARY_FILE, summary)
         return summary
+
+    def _plot_curves(self) -> None:
+        from skimo_cli.runlog.metrics import read_metrics
+        from skimo_cli.runlog.plots import PRETRAIN_PANELS, metric_curves_png
+
+        title = f"pre-training {self.preset.name} (seed {self.seed})"
+        metric_curves_png(
+            self.run / "plots" / "losses.png", read_metrics(self.run), PRETRAIN_PANELS, title=title
+        )
 
     def _log_validation(
         self, mcap: McapLog, val: dict[str, float], pred: dict[str, torch.Tensor]
