@@ -56,12 +56,15 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple, Protocol
+from typing import NamedTuple, Protocol, cast
 
 import torch
 from torch import Tensor
 
 from skimo_cli.engine.distributions import TanhNormal, standard_normal
+from skimo_cli.engine.nets import MLP, Critic, EnsembleLinear, Linear
+from skimo_cli.engine.skills import SkillPrior
+from skimo_cli.engine.world_model import SkiMoModel
 from skimo_cli.presets.schema import CEMConfig, RLConfig
 
 __all__ = [
@@ -124,11 +127,22 @@ def std_bounds(cfg: CEMConfig, schedule: PlanSchedule) -> tuple[float, float]:
 
 
 class _Model(Protocol):
-    next: Callable[[Tensor, Tensor], Tensor]
-    reward: Callable[[Tensor, Tensor], Tensor]
-    q_min: Callable[[Tensor, Tensor], Tensor]
-    policy: Callable[[Tensor], TanhNormal]
-    skill_dim: int
+    """What :func:`cem_plan` reads (read-only); :class:`PlannerModel` is the implementation."""
+
+    @property
+    def next(self) -> Callable[[Tensor, Tensor], Tensor]: ...
+
+    @property
+    def reward(self) -> Callable[[Tensor, Tensor], Tensor]: ...
+
+    @property
+    def q_min(self) -> Callable[[Tensor, Tensor], Tensor]: ...
+
+    @property
+    def policy(self) -> Callable[[Tensor], TanhNormal]: ...
+
+    @property
+    def skill_dim(self) -> int: ...
 
 
 @dataclass(frozen=True)
@@ -140,11 +154,22 @@ class SkiMoHeads:
     ``activation`` the Critic heads' hidden activation (``ModelConfig.activation``).
     """
 
-    dynamics: torch.nn.Module
-    reward: torch.nn.Module
-    critic: torch.nn.Module
-    policy: torch.nn.Module
+    dynamics: MLP
+    reward: Critic
+    critic: Critic
+    policy: SkillPrior
     activation: str
+
+    def linears(
+        self,
+    ) -> tuple[list[Linear], list[EnsembleLinear], list[EnsembleLinear], list[Linear]]:
+        """The Linear layers of D, R (after its first), Q (after its first) and pi, typed."""
+        return (
+            cast(list[Linear], list(self.dynamics.layers)),
+            cast(list[EnsembleLinear], list(self.reward.layers)),
+            cast(list[EnsembleLinear], list(self.critic.layers)),
+            cast(list[Linear], list(self.policy.mlp.layers)),
+        )
 
 
 @dataclass(frozen=True)
@@ -167,7 +192,7 @@ class PlannerModel:
 
     @classmethod
     def from_model(
-        cls, model: torch.nn.Module, policy: torch.nn.Module, *, fused: bool = True
+        cls, model: SkiMoModel, policy: torch.nn.Module, *, fused: bool = True
     ) -> PlannerModel:
         """From a ``SkiMoModel`` (online world model psi) and the task policy pi_phi.
 
@@ -176,7 +201,8 @@ class PlannerModel:
         """
         world = model.world
         act = model.config.activation
-        heads = SkiMoHeads(world.dynamics.mlp, world.reward, world.critic, policy, act)
+        pol = cast(SkillPrior, policy)  # checked by _fusable
+        heads = SkiMoHeads(world.dynamics.mlp, world.reward, world.critic, pol, act)
         return cls(
             next=world.next,
             reward=world.predict_reward,
@@ -389,24 +415,24 @@ class _PlainEvaluator:
 def _fusable(heads: SkiMoHeads) -> bool:
     """Whether the fused evaluator covers these modules (else the plain path is used)."""
     dyn, rew, cri, pol = heads.dynamics, heads.reward, heads.critic, heads.policy
-    mlp = getattr(pol, "mlp", None)
-    if mlp is None or not hasattr(pol, "head") or len(mlp.layers) < 2:
+    if not isinstance(dyn, MLP) or not isinstance(pol, SkillPrior):
         return False
-    if heads.activation not in ("elu", "relu", "tanh") or mlp.activation not in (
-        "elu",
-        "relu",
-        "tanh",
-    ):
+    if not isinstance(rew, Critic) or not isinstance(cri, Critic):
         return False
-    if dyn.activation != heads.activation or len(dyn.layers) < 2:
+    acts = ("elu", "relu", "tanh")
+    if heads.activation not in acts or pol.mlp.activation not in acts:
         return False
-    u = dyn.layers[0].out_dim
+    d_lin, r_lin, _, p_lin = heads.linears()
+    u = d_lin[0].out_dim
     return (
-        len(dyn.layers) == len(rew.layers) + 1
+        dyn.activation == heads.activation
+        and len(d_lin) >= 2
+        and len(p_lin) >= 2
+        and len(d_lin) == len(r_lin) + 1
         and rew.num_heads == 1
         and cri.num_heads == 2
         and rew.hidden_dim == u
-        and all(lay.out_dim == u for lay in dyn.layers[:-1])
+        and all(lay.out_dim == u for lay in d_lin[:-1])
     )
 
 
@@ -482,8 +508,10 @@ class _FusedEvaluator:
 
     Terminal (all C columns): pi's MLP on [h_n; 1], a_n = tanh(loc + scale * eps), both Q
     heads' first layers in one matmul on [h_n; 1; a_n], LayerNorm + tanh, stacked hidden
-    layers, min. Element-wise scratch is the buffer a layer has just consumed. (Splitting the
-    columns into L2-sized chunks was measured and did not help at these sizes.)
+    layers, min. Policy trajectories (once per plan): pi and D step by step on their P columns
+    [h_j; 1; a_j], then R on all n*P columns at once. Element-wise scratch is the buffer a
+    layer has just consumed. (Splitting the columns into L2-sized chunks was measured and did
+    not help at these sizes.)
     """
 
     def __init__(
@@ -499,13 +527,14 @@ class _FusedEvaluator:
         c = s + p
         d_h = h0.shape[0]
         dyn, rew, cri, pol = heads.dynamics, heads.reward, heads.critic, heads.policy
+        d_lin, r_lin, q_lin, p_lin = heads.linears()
         self.act, self.p_act, self.head = heads.activation, pol.mlp.activation, pol.head
-        u, uq, up = dyn.layers[0].out_dim, cri.hidden_dim, pol.mlp.layers[0].out_dim
+        u, uq, up = d_lin[0].out_dim, cri.hidden_dim, p_lin[0].out_dim
         z = dyn.in_dim - d_h
         self.d_h, self.z_dim = d_h, z
 
         # -- packed weights: copies of the live parameters, for this call only ----------------
-        w1d = _aug_first(dyn.layers[0].weight, dyn.layers[0].bias, d_h)  # [u, d_h+1+Z]
+        w1d = _aug_first(d_lin[0].weight, d_lin[0].bias, d_h)  # [u, d_h+1+Z]
         w1r = _aug_first(*_centred(rew.first.weight[0], rew.first.bias[0, 0]), d_h)
         ones_row = torch.zeros_like(w1d[:1])
         ones_row[0, d_h] = 1.0
@@ -514,25 +543,25 @@ class _FusedEvaluator:
         self.w1z = w1[:, d_h + 1 :].contiguous()  # [2u+1, Z]
         hrow = torch.cat([h0, h0.new_ones(1)])
         self.w0 = torch.cat([(w1[:, : d_h + 1] @ hrow)[:, None], self.w1z], 1)  # on [1; z_0]
-        self.w_last_d = _aug(dyn.layers[-1].weight, dyn.layers[-1].bias)  # [d_h, u+1]
+        self.w_last_d = _aug(d_lin[-1].weight, d_lin[-1].bias)  # [d_h, u+1]
         self.w_comp = w1[:, :d_h] @ self.w_last_d  # [2u+1, u+1] on [a; 1]: layer 1 after D
         self.w_comp[:, -1] += w1[:, d_h]
         self.w_hid = [  # D's and R's hidden layer i, stacked: [2, u, u+1]
             torch.stack(
                 [
-                    _aug(dyn.layers[i].weight, dyn.layers[i].bias),
-                    _aug(rew.layers[i - 1].weight[0], rew.layers[i - 1].bias[0, 0]),
+                    _aug(d_lin[i].weight, d_lin[i].bias),
+                    _aug(r_lin[i - 1].weight[0], r_lin[i - 1].bias[0, 0]),
                 ]
             )
-            for i in range(1, len(dyn.layers) - 1)
+            for i in range(1, len(d_lin) - 1)
         ]
-        self.w_last_r = _aug(rew.layers[-1].weight[0], rew.layers[-1].bias[0, 0])  # [1, u+1]
-        self.w_pi = [_aug(lay.weight, lay.bias) for lay in pol.mlp.layers]  # [out, in+1]
+        self.w_last_r = _aug(r_lin[-1].weight[0], r_lin[-1].bias[0, 0])  # [1, u+1]
+        self.w_pi = [_aug(lay.weight, lay.bias) for lay in p_lin]  # [out, in+1]
         self.w1q = torch.cat(  # both Q heads' first layers, centred per head: [2uq, d_h+1+Z]
             [_aug_first(*_centred(cri.first.weight[e], cri.first.bias[e, 0]), d_h) for e in (0, 1)]
         )
         self.w_hid_q = [  # [2, uq, uq+1] ..., the last [2, 1, uq+1]
-            torch.stack([_aug(lay.weight[e], lay.bias[e, 0]) for e in (0, 1)]) for lay in cri.layers
+            torch.stack([_aug(lay.weight[e], lay.bias[e, 0]) for e in (0, 1)]) for lay in q_lin
         ]
         # LayerNorm affine (w times sqrt(u), see _layer_norm_tanh; b expanded over columns).
         self.ln_r = (
@@ -597,7 +626,7 @@ class _FusedEvaluator:
         torch.addcmul(dist.loc.T, dist.scale.T, eps.T, out=out).tanh_()
 
     def _mlp_chain(self, x: Tensor, w1: Tensor, hid: list[Tensor], bufs: list[Tensor]) -> Tensor:
-        """D's first and hidden layers (ELU) on x [in+1, M] -> [u+1, M] activations + ones."""
+        """D's first and hidden layers on x [d_h+1+Z, M] -> their activations [u+1, M] (+ ones)."""
         act, k01 = self.act, self.k01
         cur, nxt = bufs
         torch.mm(w1, x, out=cur[:-1])
