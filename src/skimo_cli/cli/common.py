@@ -105,3 +105,16 @@ def graceful_stop() -> Iterator[Callable[[], bool]]:
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old)
+
+
+def loop_progress(label: str, con: Console) -> Progress:
+    """The progress display of a training loop: bar, count, times and a live ``info`` field."""
+    columns = [
+        TextColumn(f"[bold]{label}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        TextColumn("{task.fields[info]}"),
+    ]
+    return Progress(*columns, console=con, disable=not con.is_terminal)

@@ -114,3 +114,23 @@ def diff_presets(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list
         elif va != vb:
             out.append(f"{path}: {va!r} != {vb!r}")
     return out
+
+
+def load_for_resume(run: Path, kind: str, preset: Any, learner: Any) -> dict[str, Any]:
+    """Load the newest ``kind`` checkpoint of ``run`` into ``learner`` for an exact resume.
+
+    The checkpoint's preset must equal the run's (both validated through today's schema, so a
+    run started before a field was added still resumes). Returns the checkpoint payload.
+    """
+    from skimo_cli.presets import preset_from_dict
+
+    ckpt = load_checkpoint(run, kind=kind)
+    if preset_from_dict(ckpt["preset"], source=ckpt["path"]) != preset:
+        raise CheckpointError(
+            f"{ckpt['path']}: the checkpoint's preset differs from the run's config.yaml"
+        )
+    try:
+        learner.load_state_dict(ckpt["state"])
+    except (RuntimeError, ValueError, KeyError) as e:
+        raise CheckpointError(f"{ckpt['path']}: does not match this model ({e})") from None
+    return ckpt

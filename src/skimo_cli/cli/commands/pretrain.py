@@ -7,18 +7,17 @@ from pathlib import Path
 from typing import Any
 
 import typer
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
 from rich.table import Table
 
 from skimo_cli import api
-from skimo_cli.cli.common import err_console, graceful_stop, guarded, out_console, print_json
+from skimo_cli.cli.common import (
+    err_console,
+    graceful_stop,
+    guarded,
+    loop_progress,
+    out_console,
+    print_json,
+)
 
 SHOWN = ("loss/total", "loss/recon", "loss/consistency", "loss/bc", "loss/prior_kl")
 
@@ -62,19 +61,11 @@ def pretrain(
 ) -> None:
     """Pre-train SkiMo's skills and skill dynamics on the preset's offline dataset."""
     con = err_console()
-    columns = [
-        TextColumn("[bold]pretrain"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        TextColumn("{task.fields[losses]}"),
-    ]
     with (
         graceful_stop() as should_stop,
-        Progress(*columns, console=con, disable=not con.is_terminal) as prog,
+        loop_progress("pretrain", con) as prog,
     ):
-        task = prog.add_task("pretrain", total=None, losses="")
+        task = prog.add_task("pretrain", total=None, info="")
         from skimo_cli.engine.loops.pretrain import PretrainHooks
 
         def on_start(run: Path, job: Any) -> None:
@@ -82,7 +73,7 @@ def pretrain(
             prog.update(task, completed=job.step)
 
         def on_step(step: int, total: int, metrics: dict[str, float]) -> None:
-            prog.update(task, completed=step, total=total, losses=_short(metrics))
+            prog.update(task, completed=step, total=total, info=_short(metrics))
 
         def on_validation(step: int, metrics: dict[str, float]) -> None:
             if not con.is_terminal:

@@ -7,18 +7,17 @@ from pathlib import Path
 from typing import Any
 
 import typer
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
 from rich.table import Table
 
 from skimo_cli import api
-from skimo_cli.cli.common import err_console, graceful_stop, guarded, out_console, print_json
+from skimo_cli.cli.common import (
+    err_console,
+    graceful_stop,
+    guarded,
+    loop_progress,
+    out_console,
+    print_json,
+)
 
 
 @guarded
@@ -58,17 +57,9 @@ def train(
 ) -> None:
     """Learn the downstream task in skill space with the pre-trained skill dynamics model."""
     con = err_console()
-    columns = [
-        TextColumn("[bold]train"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        TextColumn("{task.fields[info]}"),
-    ]
     with (
         graceful_stop() as should_stop,
-        Progress(*columns, console=con, disable=not con.is_terminal) as prog,
+        loop_progress("train", con) as prog,
     ):
         task = prog.add_task("train", total=None, info="")
         from skimo_cli.engine.loops.downstream import TrainHooks

@@ -29,13 +29,12 @@ import numpy as np
 import torch
 
 from skimo_cli.engine.agent import SkiMoAgent
-from skimo_cli.engine.checkpoint import load_checkpoint, save_checkpoint
+from skimo_cli.engine.checkpoint import load_for_resume, save_checkpoint
 from skimo_cli.engine.replay import EpisodeReplay, rng_from_state, rng_state
 from skimo_cli.engine.rl_learner import RLLearner
 from skimo_cli.envs.factory import env_spec, make_env
-from skimo_cli.errors import CheckpointError
 from skimo_cli.fsutil import atomic_write_json
-from skimo_cli.presets import Preset, preset_from_dict, preset_to_dict
+from skimo_cli.presets import Preset, preset_to_dict
 from skimo_cli.runlog.mcap_log import McapLog, line_strip_scene
 from skimo_cli.runlog.metrics import MetricsWriter
 from skimo_cli.runlog.rundir import CONFIG, read_manifest
@@ -127,17 +126,7 @@ class TrainRun:
         return save_checkpoint(self.run, payload)
 
     def _restore(self) -> None:
-        ckpt = load_checkpoint(self.run, kind="train")
-        if (
-            preset_from_dict(ckpt["preset"], source=ckpt["path"]) != self.preset
-        ):  # both through today's schema
-            raise CheckpointError(
-                f"{ckpt['path']}: the checkpoint's preset differs from the run's config.yaml"
-            )
-        try:
-            self.learner.load_state_dict(ckpt["state"])
-        except (RuntimeError, ValueError, KeyError) as e:
-            raise CheckpointError(f"{ckpt['path']}: does not match this model ({e})") from None
+        ckpt = load_for_resume(self.run, "train", self.preset, self.learner)
         self.replay.load_state_dict(ckpt["replay"])
         self.rng = rng_from_state(ckpt["rng"]["replay"])
         self.update_gen.set_state(ckpt["rng"]["update"])

@@ -31,14 +31,14 @@ import numpy as np
 import torch
 
 from skimo_cli.data.formats import Dataset
-from skimo_cli.engine.checkpoint import load_checkpoint, save_checkpoint
+from skimo_cli.engine.checkpoint import load_for_resume, save_checkpoint
 from skimo_cli.engine.learner import PretrainLearner
 from skimo_cli.engine.losses import pretrain_loss
 from skimo_cli.engine.replay import WindowSampler, rng_from_state, rng_state, split_indices
 from skimo_cli.engine.world_model import SkiMoModel, build_model
 from skimo_cli.errors import CheckpointError, DataError
 from skimo_cli.fsutil import atomic_write_json
-from skimo_cli.presets import Preset, preset_from_dict, preset_to_dict
+from skimo_cli.presets import Preset, preset_to_dict
 from skimo_cli.runlog.mcap_log import McapLog, line_strip_scene
 from skimo_cli.runlog.metrics import MetricsWriter
 from skimo_cli.runlog.rundir import CONFIG, read_manifest
@@ -189,13 +189,7 @@ class PretrainRun:
         return save_checkpoint(self.run, payload)
 
     def _restore(self) -> None:
-        ckpt = load_checkpoint(self.run, kind="pretrain")
-        if (
-            preset_from_dict(ckpt["preset"], source=ckpt["path"]) != self.preset
-        ):  # both through today's schema
-            raise CheckpointError(
-                f"{ckpt['path']}: the checkpoint's preset differs from the run's config.yaml"
-            )
+        ckpt = load_for_resume(self.run, "pretrain", self.preset, self.learner)
         if (
             ckpt["dataset_sha256"]
             and self.data_sha256
@@ -205,10 +199,6 @@ class PretrainRun:
                 f"{ckpt['path']}: trained on dataset sha256 {ckpt['dataset_sha256'][:12]}…, but the "
                 f"dataset now has {self.data_sha256[:12]}… (was it regenerated?)"
             )
-        try:
-            self.learner.load_state_dict(ckpt["state"])
-        except (RuntimeError, ValueError, KeyError) as e:
-            raise CheckpointError(f"{ckpt['path']}: does not match this model ({e})") from None
         self.rng = rng_from_state(ckpt["rng"]["numpy"])
         self.gen.set_state(ckpt["rng"]["torch"])
         self.step = int(ckpt["step"])
