@@ -9,7 +9,6 @@ the 3,046 of the full set (algorithm.md §9.6); ``--full-generation`` also times
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -24,18 +23,11 @@ except ImportError:  # running from a checkout without installing: use its src/
 
 import numpy as np
 
+# Runs as `python benchmarks/X.py`, so sys.path[0] is benchmarks/ and `_bench` imports.
+from _bench import cpu_model, write_report
+
 import skimo_cli.envs  # noqa: F401  (MUJOCO_GL selection + registration, before mujoco)
 from skimo_cli.envs.gl import gl_status
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def _version(dist: str) -> str | None:
@@ -53,7 +45,7 @@ def machine_info() -> dict:
     except AttributeError:
         usable = os.cpu_count()
     return {
-        "cpu_model": _cpu_model(),
+        "cpu_model": cpu_model(),
         "cpu_count": os.cpu_count(),
         "usable_cores": usable,
         "platform": platform.platform(),
@@ -190,10 +182,8 @@ def main(argv: list[str] | None = None) -> int:
     for k, v in rows:
         print(f"{k:<{width}}  {v}")
 
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
-    print(f"wrote {out}")
+    write_report(args.out, result)
+    print(f"wrote {args.out}")
     return 0
 
 

@@ -30,12 +30,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+# Runs as `python benchmarks/X.py`, so sys.path[0] is benchmarks/ and `_bench` imports.
+from _bench import machine_info, make_report, matmul_peak, run_worker, write_report
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
@@ -82,18 +83,6 @@ def plan_flops(preset, horizon: int) -> dict[str, int]:
 # Measurement (one preset per subprocess)
 
 
-def matmul_peak(a, b, out, reps: int = 3) -> float:
-    """Best GFLOP/s of ``reps`` timed ``torch.mm`` (square, same threads as the plans)."""
-    import torch
-
-    best = 0.0
-    for _ in range(reps):
-        t = time.perf_counter()
-        torch.mm(a, b, out=out)
-        best = max(best, 2 * PEAK_SIZE**3 / (time.perf_counter() - t) / 1e9)
-    return best
-
-
 def _time_plans(plan, reps: int) -> tuple[list[float], list[float]]:
     wall, cpu = [], []
     for _ in range(reps):
@@ -123,7 +112,7 @@ def worker(name: str, sets: int, reps: int, warmup: int, threads: int, plain: bo
     flops = plan_flops(preset, schedule.horizon)
     a, b = torch.randn(PEAK_SIZE, PEAK_SIZE), torch.randn(PEAK_SIZE, PEAK_SIZE)
     out = torch.empty(PEAK_SIZE, PEAK_SIZE)
-    matmul_peak(a, b, out, 2)  # warm-up
+    matmul_peak(a, b, 2, out=out)  # warm-up
 
     variants = {"fused": PlannerModel.from_model(model, model.prior)}
     assert variants["fused"].fused is not None, "the fused evaluator does not cover this preset"
@@ -149,7 +138,7 @@ def worker(name: str, sets: int, reps: int, warmup: int, threads: int, plain: bo
             plan()
         peaks, walls, cpus, ratios = [], [], [], []
         for _ in range(sets if key == "fused" else max(1, sets // 2)):
-            peak = matmul_peak(a, b, out)  # right before each timed set
+            peak = matmul_peak(a, b, out=out)  # right before each timed set
             wall, cpu = _time_plans(plan, reps)
             peaks.append(peak)
             walls += wall
@@ -172,26 +161,6 @@ def worker(name: str, sets: int, reps: int, warmup: int, threads: int, plain: bo
             "achieved_gflops_executed": flops["executed"] / statistics.median(walls) / 1e9,
         }
     return result
-
-
-def machine_info(threads: int) -> dict:
-    import torch
-
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return {
-        "cpu": cpu,
-        "logical_cpus": os.cpu_count(),
-        "torch_threads": threads,
-        "torch": torch.__version__,
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-        "mkl": torch.backends.mkl.is_available(),
-    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -225,17 +194,14 @@ def main(argv: list[str] | None = None) -> int:
         cmd = [sys.executable, __file__, "--worker", name, "--threads", str(args.threads)]
         cmd += ["--quick"] if args.quick else []
         cmd += ["--no-plain"] if args.no_plain else []
-        proc = subprocess.run(cmd, capture_output=True, text=True, check=True)
-        results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
-    report = {
-        "machine": machine_info(args.threads),
-        "load_average_before": load_before,
-        "load_average_after": os.getloadavg(),
-        "note": "other processes may share the cores during the measurement",
-        "flops": "2 per multiply-add of every matmul; nominal = iterations x C x (n (D + R) + "
+        results.append(run_worker(cmd))
+    report = make_report(
+        machine_info(args.threads),
+        load_before,
+        results,
+        flops="2 per multiply-add of every matmul; nominal = iterations x C x (n (D + R) + "
         "Q + pi) + N_pi x n x (pi + D + R); executed = what the fused evaluator multiplies",
-        "results": results,
-    }
+    )
     head = (
         f"{'preset':8s} {'N':>2s} {'eval':6s} {'ms med':>7s} {'ms min':>7s} {'cpu ms':>7s} "
         f"{'GFLOP':>6s} {'exec':>5s} {'peak':>5s} {'floor':>6s} {'ratio':>6s} {'best':>5s}"
@@ -259,9 +225,7 @@ def main(argv: list[str] | None = None) -> int:
         "just before it."
     )
     print(f"load average before {load_before}, after {report['load_average_after']}")
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+    write_report(args.out, report)
     return 0
 
 

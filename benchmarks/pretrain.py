@@ -31,13 +31,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+# Runs as `python benchmarks/X.py`, so sys.path[0] is benchmarks/ and `_bench` imports.
+from _bench import machine_info, make_report, matmul_rate, run_worker, write_report
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
@@ -112,17 +113,6 @@ def update_flops(preset) -> dict[str, dict[str, int]]:
 # Measurement (one preset per subprocess)
 
 
-def matmul_rate(a, b, reps: int) -> list[float]:
-    """GFLOP/s of ``reps`` timed ``a @ b`` (square, same threads as the updates)."""
-    size = a.shape[0]
-    rates = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        a @ b
-        rates.append(2 * size**3 / (time.perf_counter() - t) / 1e9)
-    return rates
-
-
 def synthetic_batch(preset, generator):
     import torch
 
@@ -187,27 +177,6 @@ def worker(name: str, overlays: list[str], warmup: int, timed: int, threads: int
     }
 
 
-def machine_info(threads: int) -> dict:
-    import torch
-
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return {
-        "cpu": cpu,
-        "logical_cpus": os.cpu_count(),
-        "torch_threads": threads,
-        "torch": torch.__version__,
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-        "mkl": torch.backends.mkl.is_available(),
-        "mkldnn": torch.backends.mkldnn.is_available(),
-    }
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="1 warm-up + 2 timed updates per preset")
@@ -235,15 +204,8 @@ def main(argv: list[str] | None = None) -> int:
         cmd = [sys.executable, __file__, "--worker", name, "--threads", str(threads)]
         cmd += ["--quick"] if args.quick else []
         cmd += ["--overlays", *args.overlays] if args.overlays else []
-        proc = subprocess.run(cmd, capture_output=True, text=True, check=True)
-        results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
-    report = {
-        "machine": machine_info(threads),
-        "load_average_before": load_before,
-        "load_average_after": os.getloadavg(),
-        "note": "other processes may share the cores during the measurement",
-        "results": results,
-    }
+        results.append(run_worker(cmd))
+    report = make_report(machine_info(threads), load_before, results)
     header = (
         f"{'preset':10s} {'upd/s':>6s} {'s/upd':>6s} {'GFLOP':>6s} {'GFLOP/s':>8s} "
         f"{'peak':>6s} {'%peak':>6s} {'%adj':>6s} {'RSS MiB':>8s}"
@@ -261,9 +223,7 @@ def main(argv: list[str] | None = None) -> int:
         "of the same against the matmul rate measured just before that update."
     )
     print(f"load average before {load_before}, after {report['load_average_after']}")
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+    write_report(args.out, report)
     return 0
 
 

@@ -25,12 +25,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+# Runs as `python benchmarks/X.py`, so sys.path[0] is benchmarks/ and `_bench` imports.
+from _bench import machine_info, make_report, matmul_rate, run_worker, write_report
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
@@ -144,16 +145,6 @@ def update_flops(preset) -> tuple[dict[str, float], float]:
     return {key: (f + bw) / 1e9 for key, (f, bw) in out.items()}, wasted / 1e9
 
 
-def matmul_rate(a, b, reps: int) -> list[float]:
-    size = a.shape[0]
-    rates = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        a @ b
-        rates.append(2 * size**3 / (time.perf_counter() - t) / 1e9)
-    return rates
-
-
 def synthetic_batch(preset, generator):
     import torch
 
@@ -259,21 +250,8 @@ def main(argv: list[str] | None = None) -> int:
         for case in args.cases:
             cmd = [sys.executable, __file__, "--worker", case, "--threads", str(threads)]
             cmd += ["--quick"] if args.quick else []
-            proc = subprocess.run(cmd, capture_output=True, text=True, check=True)
-            results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
-    report = {
-        "machine": {
-            "cpu": platform.processor(),
-            "logical_cpus": os.cpu_count(),
-            "torch_threads": thread_counts,
-            "torch": torch.__version__,
-            "python": platform.python_version(),
-        },
-        "load_average_before": load_before,
-        "load_average_after": os.getloadavg(),
-        "note": "other processes may share the cores during the measurement",
-        "results": results,
-    }
+            results.append(run_worker(cmd))
+    report = make_report(machine_info(thread_counts), load_before, results)
     print(
         f"{'case':22s} {'thr':>3s} {'B':>4s} {'N':>3s} {'GFLOP':>6s} {'peak':>6s} {'floor ms':>9s} "
         f"{'median ms':>10s} {'x floor':>8s} {'x adj':>6s}"
@@ -286,9 +264,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['x_floor']:8.2f} {r['x_floor_adjacent_median']:6.2f}"
         )
     print(f"load average before {load_before}, after {report['load_average_after']}")
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+    write_report(args.out, report)
     return 0
 
 
