@@ -103,5 +103,6 @@ PRETRAIN_PANELS = [
     ("behaviour cloning", ["loss/bc"]),
     ("consistency (latent)", ["loss/consistency"]),
     ("KL terms", ["loss/prior_kl", "loss/encoder_kl"]),
-    ("open-loop error after N skills", ["pred/rmse_final", "pred/pos_error_final"]),
+    ("open-loop error after N skills", ["pred/pos_error_final", "pred/pos_error_static_final"]),
+    ("latent open-loop error after N skills", ["pred/latent_mse_final"]),
 ]

@@ -94,7 +94,8 @@ def open_loop_prediction(
     obs [B, N*H+1, obs_dim], actions [B, N*H, A]. Skills are the posterior modes
     z_t = tanh(mu_q(a_{tH:tH+H}, E^L(s_{tH:tH+H}))); predictions h^_0 = E(s_0),
     h^_{t+1} = D(h^_t, z_t) are decoded by O (mean) and un-normalised.
-    Returns ``real`` and ``imagined`` [B, N+1, obs_dim] at the skill boundaries s_{tH}.
+    Returns ``real`` and ``imagined`` [B, N+1, obs_dim] at the skill boundaries s_{tH}, and
+    ``latent_error`` [B, N+1]: mean over dims of (h^_t - E^-(s_tH))^2, the latent-space error.
     """
     big_h = model.skill_horizon
     b, w, _ = obs.shape
@@ -106,10 +107,13 @@ def open_loop_prediction(
     for t in range(n):
         h = model.world.next(h, z[:, t])
         latents.append(h)
-    mean, _std = model.decode(torch.stack(latents, dim=1))  # preprocessed space
+    latent = torch.stack(latents, dim=1)  # [B, N+1, d_h]
+    mean, _std = model.decode(latent)  # preprocessed space
     norm = model.normalizer
     imagined = (mean - norm.shift) / norm.scale if norm.enabled else mean
-    return {"real": obs[:, ::big_h], "imagined": imagined}
+    target = model.encode_target(obs[:, ::big_h])  # E^-(s_tH), what consistency trains D towards
+    latent_error = (latent - target).square().mean(-1)
+    return {"real": obs[:, ::big_h], "imagined": imagined, "latent_error": latent_error}
 
 
 def prediction_errors(real: torch.Tensor, imagined: torch.Tensor, maze: bool) -> dict[str, float]:
@@ -120,6 +124,9 @@ def prediction_errors(real: torch.Tensor, imagined: torch.Tensor, maze: bool) ->
         dist = (imagined[..., :2] - real[..., :2]).norm(dim=-1)  # [B, N+1]
         out["pred/pos_error_1"] = float(dist[:, 1].mean())
         out["pred/pos_error_final"] = float(dist[:, -1].mean())
+        # reference: predicting "the agent stays where it started"
+        static = (real[:, -1, :2] - real[:, 0, :2]).norm(dim=-1)
+        out["pred/pos_error_static_final"] = float(static.mean())
     return out
 
 
@@ -243,6 +250,7 @@ class PretrainRun:
             out.update(
                 prediction_errors(pred["real"], pred["imagined"], self.preset.env.kind == "maze")
             )
+            out["pred/latent_mse_final"] = float(pred["latent_error"][:, -1].mean())
         finally:
             self.model.train()
         return out, pred
