@@ -91,7 +91,10 @@ def test_cli_pretrain_writes_a_complete_run(tmp_path, data_root):
         "loss/encoder_kl",
         "loss/prior_kl",
         "pred/pos_error_final",
+        "pred/pos_error_static_final",
+        "pred/latent_mse_final",
     } <= set(val)
+    assert val["pred/latent_mse_final"] >= 0 and val["pred/pos_error_static_final"] > 0
     # MCAP: expected topics and counts
     (mcap,) = out["mcap"]
     report = check_mcap(mcap)
