@@ -87,7 +87,18 @@ def metric_curves_png(
                     ax.plot(xs, ys, style, lw=1.2, label=f"{key} ({phase})")
         ax.set_title(panel_title, fontsize=9)
         ax.set_xlabel(x)
-        ax.legend(fontsize=6)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6)
+        else:
+            ax.text(
+                0.5,
+                0.5,
+                "not logged by this run",
+                ha="center",
+                va="center",
+                transform=ax.transAxes,
+                fontsize=8,
+            )
         ax.grid(alpha=0.3)
     if title:
         fig.suptitle(title, fontsize=10)

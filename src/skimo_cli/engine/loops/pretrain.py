@@ -364,10 +364,10 @@ class PretrainRun:
             mcap.scene("/pretrain/paths", line_strip_scene(strips, t_ns), log_time_ns=t_ns)
             from skimo_cli.runlog.plots import maze_real_vs_imagined_png
 
+            pos = val.get("pred/pos_error_final", float("nan"))
             title = (
-                f"step {self.step}: real (solid) vs open-loop skill dynamics (dashed), "
-                f"{real.shape[1] - 1} skills; pos. error after the last skill "
-                f"{val.get('pred/pos_error_final', float('nan')):.2f}"
+                f"step {self.step}: real (solid) vs open-loop skill dynamics (dashed)\n"
+                f"{real.shape[1] - 1} skills, mean position error after the last: {pos:.2f}"
             )
             maze_real_vs_imagined_png(
                 self.run / "plots" / "real_vs_imagined.png",
