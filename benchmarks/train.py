@@ -1,0 +1,106 @@
+"""End-to-end downstream-RL speed on Maze: env steps/s after warm-up at the full planning horizon.
+
+Runs the real training loop (``TrainRun``: CEM plan every H steps, the frozen low-level policy,
+MCAP logging, update rounds of 10 mini-batches every 500 env steps) on the Table 2 Maze preset
+with randomly initialised networks (speed does not depend on the weights), with the planning
+schedule set to its end (N = 10) and the env step past warm-up. The first episode fills the
+replay (plans only); the second one includes the update rounds. Prints a table, writes JSON.
+
+    python benchmarks/train.py [--steps 2000] [--threads 2] [--out benchmarks/results/train.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+# Runs as `python benchmarks/train.py`, so sys.path[0] is benchmarks/ and `_bench` imports.
+from _bench import NOTE, machine_info, write_report  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument(
+        "--steps", type=int, default=2000, help="env steps per measured episode (episode length)"
+    )
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "train.json"))
+    args = ap.parse_args(argv)
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from skimo_cli.engine.loops.downstream import TrainRun
+    from skimo_cli.engine.world_model import build_model
+    from skimo_cli.presets import load_preset, preset_to_dict
+    from skimo_cli.runlog.rundir import create_run_dir
+
+    preset = load_preset(
+        "maze", [], [f"env.episode_length={args.steps}", "rl.total_steps=100000000"]
+    )
+    model = build_model(preset)
+    payload = {
+        "kind": "pretrain",
+        "path": "<random init>",
+        "preset": preset_to_dict(preset),
+        "state": {"model": model.state_dict()},
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        run = create_run_dir(Path(tmp), preset, "bench-train", seed=0, device="cpu", argv=sys.argv)
+        job = TrainRun(preset, payload, run, device=torch.device("cpu"), seed=0)
+        job.env_step = job.schedule_step = preset.rl.warmup_steps + preset.cem.horizon_decay_steps
+        job.next_eval = job.next_checkpoint = job.next_plan_log = 10**12
+        t0 = time.perf_counter()
+        job.run_until(job.env_step + args.steps)  # episode 1: plans only (replay still empty)
+        t1 = time.perf_counter()
+        updates_before = job.updates
+        job.run_until(job.env_step + args.steps)  # episode 2: plans + update rounds
+        t2 = time.perf_counter()
+        n_updates = job.updates - updates_before
+        # a separate timing of one update round on the filled replay
+        batch_rng = job.rng
+        tu = time.perf_counter()
+        for _ in range(10):
+            b = {
+                k: torch.from_numpy(v)
+                for k, v in job.replay.sample(
+                    preset.rl.batch_size, preset.rl.planning_horizon, batch_rng
+                ).items()
+            }
+            job.learner.update(b, job.update_gen)
+        update_ms = (time.perf_counter() - tu) / 10 * 1e3
+    plans = args.steps / preset.model.skill_horizon
+    res = {
+        "preset": "maze",
+        "planning_horizon": preset.rl.planning_horizon,
+        "episode_steps": args.steps,
+        "plans_only_env_steps_per_s": args.steps / (t1 - t0),
+        "plans_only_ms_per_skill": (t1 - t0) / plans * 1e3,
+        "with_updates_env_steps_per_s": args.steps / (t2 - t1),
+        "updates_in_episode": n_updates,
+        "update_ms_batch_128": update_ms,
+        "threads": args.threads,
+    }
+    print(f"{'case':<42} {'value':>10}")
+    for k, v in res.items():
+        print(f"{k:<42} {v:>10.1f}" if isinstance(v, float) else f"{k:<42} {v!s:>10}")
+    report = {
+        "benchmark": "train",
+        "machine": machine_info(args.threads),
+        "load_average": os.getloadavg(),
+        "note": NOTE,
+        "results": [res],
+    }
+    if args.out:
+        write_report(args.out, report)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
