@@ -183,10 +183,12 @@ class TrainRun:
         mcap: McapLog | None,
         metrics: MetricsWriter | None,
         hooks: TrainHooks,
-        *,
-        total_steps: int,
     ) -> dict[str, Any]:
-        """One training episode, with update rounds at skill boundaries."""
+        """One training episode, with update rounds at skill boundaries.
+
+        An episode always runs to its end, even past ``total_steps``: only complete episodes
+        are stored and sampleable (§6.1), and checkpoints fall on episode boundaries.
+        """
         env, rl, big_h = self.env, self.rl, self.preset.model.skill_horizon
         obs = self._reset(env, None if self.env_seeded else self.seed)
         self.env_seeded = True
@@ -241,8 +243,6 @@ class TrainRun:
                         )
                     if hooks.on_update:
                         hooks.on_update(self.env_step, m)
-            if self.env_step >= total_steps and not done:
-                pass  # finish the episode: only complete episodes are stored and sampleable
         self.replay.add_episode(
             np.stack(hl_obs),
             np.stack(hl_skills),
@@ -330,7 +330,7 @@ class TrainRun:
         t0, s0 = time.perf_counter(), self.env_step
         try:
             while self.env_step < total_steps:
-                self.run_episode(mcap, metrics, hooks, total_steps=total_steps)
+                self.run_episode(mcap, metrics, hooks)
                 if self.env_step >= self.next_eval:
                     ev = self.evaluate(self.rl.eval_episodes)
                     last_eval = {"score": ev["score_mean"], "return": ev["return_mean"]}
