@@ -42,30 +42,7 @@ CASES = {
     "maze+official": ("maze", ["official"]),
     # Experiment, not the shipped code: the critics' ELU with an output-form backward (a
     # proposed nets.py change; its forward is nets' formula, bit for bit).
-    "maze+fast_critic_elu": ("maze", []),
 }
-
-
-def patch_critic_elu(model) -> None:
-    """Give R, Q, R^-, Q^- an ELU whose backward is g * (1 + min(out, 0)) (2 passes) instead of
-    autograd through max(x, exp(min(x, 0)) - 1) (about 8 passes)."""
-    import torch
-
-    class _ELU(torch.autograd.Function):
-        @staticmethod
-        def forward(ctx, x):
-            out = torch.maximum(x, torch.exp(torch.clamp_max(x, 0.0)) - 1.0)
-            ctx.save_for_backward(out)
-            return out
-
-        @staticmethod
-        def backward(ctx, grad):
-            (out,) = ctx.saved_tensors
-            return torch.addcmul(grad, grad, torch.clamp_max(out, 0.0))
-
-    for world in (model.world, model.target):
-        for critic in (world.reward, world.critic):
-            critic.act = _ELU.apply
 
 
 def _shapes(in_dim: int, hidden: int, out_dim: int, layers: int) -> list[tuple[int, int]]:
@@ -178,8 +155,6 @@ def worker(case: str, warmup: int, timed: int, threads: int) -> dict:
         "state": {"model": model.state_dict()},
     }
     learner = RLLearner.from_pretrained(payload, preset)
-    if case.endswith("+fast_critic_elu"):
-        patch_critic_elu(learner.model)
     g = torch.Generator().manual_seed(0)
     batch = synthetic_batch(preset, g)
     a, bm = torch.randn(2048, 2048), torch.randn(2048, 2048)

@@ -391,3 +391,20 @@ def test_soft_update_is_the_ema_formula() -> None:
     soft_update_(model.target, model.world, 1.0)
     for t, n in zip(model.target.parameters(), online, strict=True):
         assert torch.equal(t, n)
+
+
+def test_elu_custom_backward_matches_autograd():
+    from skimo_cli.engine.nets import activation_fn
+
+    g = torch.Generator().manual_seed(0)
+    x = (torch.randn(4096, generator=g, dtype=torch.float64) * 3).requires_grad_(True)
+    y = activation_fn("elu")(x)
+    ref = torch.nn.functional.elu(x)
+    torch.testing.assert_close(y, ref, atol=1e-7, rtol=0)
+    w = torch.randn(4096, generator=g, dtype=torch.float64)
+    (gx,) = torch.autograd.grad((y * w).sum(), x)
+    (gr,) = torch.autograd.grad((ref * w).sum(), x)
+    torch.testing.assert_close(gx, gr, atol=1e-7, rtol=1e-7)
+    assert torch.autograd.gradcheck(
+        activation_fn("elu"), (x[:64].detach().clone().requires_grad_(True),)
+    )

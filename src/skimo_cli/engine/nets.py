@@ -69,10 +69,30 @@ def _act_inplace(name: str) -> Callable[[Tensor], Tensor]:
     }[name]
 
 
+class _ELU(torch.autograd.Function):
+    """ELU (alpha = 1) with a two-pass backward: elu'(x) = 1 + min(elu(x), 0).
+
+    Same forward values as ``max(x, exp(min(x, 0)) - 1)``; autograd through that formula costs
+    about 8 element-wise passes in the backward, this one 2 (measured: the downstream update's
+    critic backward roughly halves, benchmarks/rl_update.py).
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:  # type: ignore[override]
+        out = torch.maximum(x, torch.exp(torch.clamp_max(x, 0.0)) - 1.0)
+        ctx.save_for_backward(out)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:  # type: ignore[override]
+        (out,) = ctx.saved_tensors
+        return torch.addcmul(grad, grad, torch.clamp_max(out, 0.0))
+
+
 def activation_fn(name: str) -> Callable[[Tensor], Tensor]:
     """Out-of-place activation for the small, plain-autograd paths (same ELU formula)."""
     if name == "elu":
-        return lambda x: torch.maximum(x, torch.exp(torch.clamp_max(x, 0.0)) - 1.0)
+        return _ELU.apply
     return {"relu": torch.relu, "tanh": torch.tanh, "silu": torch.nn.functional.silu}[name]
 
 
