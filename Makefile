@@ -30,11 +30,13 @@ install: $(PY) system-deps ## Create .venv and install skimo with its dev tools
 	$(PIP) install -q "$(TORCH_SPEC)"
 	$(PIP) install -q -e '.[dev,hdf5]'
 
-quickstart: install ## Install, build the Maze data here (no download), pre-train briefly
+quickstart: install ## Install, then the whole Maze pipeline on a tiny budget: data, pretrain, train, eval with video
 	$(SKIMO) data fetch maze --source generate --episodes 300 --jobs 2 --data-dir $(QUICK_DIR)/data --force
 	$(SKIMO) data info maze --data-dir $(QUICK_DIR)/data
 	$(SKIMO) pretrain --preset maze --preset debug --steps 200 --data-dir $(QUICK_DIR)/data --runs-dir $(QUICK_DIR)/runs
-	@echo "quickstart: data in $(QUICK_DIR)/data/maze, the run (metrics, checkpoints, MCAP, plot) in $(QUICK_DIR)/runs/maze/"
+	$(SKIMO) train --preset maze --preset debug --runs-dir $(QUICK_DIR)/runs
+	$(SKIMO) eval "$$(ls -d $(QUICK_DIR)/runs/maze/*-train-seed0 | tail -n 1)" --episodes 1 --render-offscreen
+	@echo "quickstart: data in $(QUICK_DIR)/data/maze; runs (metrics, checkpoints, MCAP for Foxglove, plots, eval/ with MP4) in $(QUICK_DIR)/runs/maze/"
 
 test: ## The default test suite (no slow tests); what CI runs
 	$(PY) -m pytest -m "not slow" -q
