@@ -611,3 +611,18 @@ def evaluate(
     }
     atomic_write_json(out / "eval.json", report)
     return report
+
+
+def logs_check(run: str) -> dict[str, Any]:
+    """Check every ``*.mcap`` below a run directory (``skimo logs check``)."""
+    from skimo_cli.errors import CheckpointError
+    from skimo_cli.runlog.mcap_log import check_mcap
+
+    root = Path(run).expanduser()
+    if not root.is_dir():
+        raise CheckpointError(f"{root} is not a directory (give a run directory)")
+    files = sorted(root.rglob("*.mcap"))
+    if not files:
+        raise CheckpointError(f"{root} has no MCAP files (is it a run directory?)")
+    reports = [check_mcap(f) for f in files]
+    return {"run": str(root), "ok": all(r["ok"] for r in reports), "files": reports}

@@ -318,3 +318,37 @@ def test_ctrl_c_stops_cleanly_with_final_checkpoint(tmp_path, data_root):
     assert load_checkpoint(summary["run"])["step"] == summary["step"]
     assert all(check_mcap(p)["ok"] for p in summary["mcap"])
     assert "stopping after this step" in err
+
+
+def test_logs_check(tmp_path, data_root):
+    res = runner.invoke(
+        app,
+        [
+            "pretrain",
+            *TINY,
+            "--steps",
+            "4",
+            "--data-dir",
+            str(data_root),
+            "--runs-dir",
+            str(tmp_path / "runs"),
+            "--json",
+        ],
+    )
+    run = json.loads(res.stdout)["run"]
+    ok = runner.invoke(app, ["logs", "check", run, "--json"])
+    assert ok.exit_code == 0, ok.output
+    rep = json.loads(ok.stdout)
+    assert (
+        rep["ok"] and len(rep["files"]) == 1 and rep["files"][0]["topics"]["/pretrain/train"] == 2
+    )
+    # a log cut short (as a kill would leave it) is reported, with exit code 3
+    path = rep["files"][0]["path"]
+    from pathlib import Path
+
+    raw = Path(path).read_bytes()
+    Path(path).write_bytes(raw[: len(raw) // 2])
+    bad = runner.invoke(app, ["logs", "check", run])
+    assert bad.exit_code == 3 and "no" in bad.stdout
+    missing = runner.invoke(app, ["logs", "check", str(tmp_path / "nope")])
+    assert missing.exit_code == 6 and "not a directory" in missing.stderr

@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from skimo_cli import __version__
-from skimo_cli.cli.commands import data, presets
+from skimo_cli.cli.commands import data, logs, presets
 from skimo_cli.cli.commands import eval as eval_cmd
 from skimo_cli.cli.commands import pretrain as pretrain_cmd
 from skimo_cli.cli.commands import train as train_cmd
@@ -19,6 +19,7 @@ app = typer.Typer(
 )
 app.add_typer(data.app, name="data")
 app.add_typer(presets.app, name="presets")
+app.add_typer(logs.app, name="logs")
 app.command("pretrain")(pretrain_cmd.pretrain)
 app.command("train")(train_cmd.train)
 app.command("eval")(eval_cmd.eval_)
