@@ -146,3 +146,13 @@ def test_eval_render_offscreen_writes_video_and_frames(tmp_path, pretrained):
     mc = check_mcap(rep["mcap"])
     assert mc["ok"] and mc["topics"]["/eval/camera"] == 100 and mc["topics"]["/eval/step"] == 100
     assert np.asarray(frames).std() > 0
+
+
+def test_seeds_in_parallel_processes(tmp_path, pretrained):
+    """--seeds 2 --jobs 2: two spawned processes, one run directory per seed, a summary."""
+    res = _train(tmp_path, pretrained, "--seeds", "2", "--jobs", "2", "--steps", "100")
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert out["seeds"] == [0, 1] and [r["seed"] for r in out["runs"]] == [0, 1]
+    assert len({r["run"] for r in out["runs"]}) == 2 and all(r["finished"] for r in out["runs"])
+    assert "score_recent" in out
