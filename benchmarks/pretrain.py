@@ -1,10 +1,11 @@
 """Benchmark one pre-training update (Eq. 5 forward + backward + Adam + target EMA).
 
     python benchmarks/pretrain.py [--quick] [--out benchmarks/results/pretrain.json]
-                                  [--presets maze kitchen] [--threads N]
+                                  [--presets maze kitchen] [--threads 1 2]
 
-For each preset at its full Table 2 sizes and batch (512) it reports, each preset measured in
-its own fresh subprocess:
+For each preset at its full Table 2 sizes and batch (512) and each thread count (default 1 and
+2; the target of issue 3 is stated against the ~150 GFLOP/s peak, which is this host's
+1-thread peak), each measured in its own fresh subprocess, it reports:
 
 * updates/s (median over the timed updates, after warm-up updates),
 * peak RSS of that subprocess (``resource.getrusage``; includes torch's own ~300 MB),
@@ -154,6 +155,7 @@ def worker(name: str, overlays: list[str], warmup: int, timed: int, threads: int
     best_peak = max(peaks)
     return {
         "preset": name,
+        "threads": threads,
         "overlays": overlays,
         "batch_size": preset.pretrain.batch_size,
         "num_skills": preset.pretrain.num_skills,
@@ -186,34 +188,35 @@ def main(argv: list[str] | None = None) -> int:
         help="write the JSON here",
     )
     ap.add_argument("--presets", nargs="+", default=["maze", "kitchen"])
-    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    ap.add_argument(
+        "--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to measure"
+    )
     ap.add_argument("--overlays", nargs="*", default=[], help="preset overlays, e.g. official")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    warmup, timed = (1, 2) if args.quick else (2, 5)
-    import torch
-
-    threads = args.threads or torch.get_num_threads()
+    warmup, timed = (1, 2) if args.quick else (2, 9)
     if args.worker:
-        print(json.dumps(worker(args.worker, args.overlays, warmup, timed, threads)))
+        print(json.dumps(worker(args.worker, args.overlays, warmup, timed, args.threads[0])))
         return 0
 
     results = []
     load_before = os.getloadavg()
     for name in args.presets:
-        cmd = [sys.executable, __file__, "--worker", name, "--threads", str(threads)]
-        cmd += ["--quick"] if args.quick else []
-        cmd += ["--overlays", *args.overlays] if args.overlays else []
-        results.append(run_worker(cmd))
-    report = make_report(machine_info(threads), load_before, results)
+        for threads in args.threads:
+            cmd = [sys.executable, __file__, "--worker", name, "--threads", str(threads)]
+            cmd += ["--quick"] if args.quick else []
+            cmd += ["--overlays", *args.overlays] if args.overlays else []
+            results.append(run_worker(cmd))
+    report = make_report(machine_info(args.threads), load_before, results)
     header = (
-        f"{'preset':10s} {'upd/s':>6s} {'s/upd':>6s} {'GFLOP':>6s} {'GFLOP/s':>8s} "
+        f"{'preset':10s} {'thr':>3s} {'upd/s':>6s} {'s/upd':>6s} {'GFLOP':>6s} {'GFLOP/s':>8s} "
         f"{'peak':>6s} {'%peak':>6s} {'%adj':>6s} {'RSS MiB':>8s}"
     )
     print(header)
     for r in results:
         print(
-            f"{r['preset']:10s} {r['updates_per_second']:6.2f} {r['median_update_seconds']:6.3f} "
+            f"{r['preset']:10s} {r['threads']:3d} {r['updates_per_second']:6.2f} "
+            f"{r['median_update_seconds']:6.3f} "
             f"{r['gflop_per_update']:6.1f} {r['achieved_gflops']:8.1f} "
             f"{r['matmul_peak_gflops']:6.0f} {100 * r['fraction_of_peak']:5.1f}% "
             f"{100 * r['fraction_of_adjacent_peak_median']:5.1f}% {r['peak_rss_mib']:8.0f}"

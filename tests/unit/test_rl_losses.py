@@ -191,7 +191,10 @@ def test_gradients_are_scaled_by_one_over_n(monkeypatch):
     monkeypatch.setattr(rl_losses, "scale_grad", lambda x, scale: x)
     unscaled = grads()
     for s, u in zip(scaled, unscaled, strict=True):
-        assert torch.allclose(u, s * n, rtol=1e-5, atol=1e-8)
+        # x N is not exact in float32 (N = 10): entries near 0 get an absolute tolerance
+        # relative to the gradient's scale (cancellation leaves ~1e-7 of it there)
+        atol = 1e-6 * float(u.abs().max())
+        assert torch.allclose(u, s * n, rtol=1e-5, atol=atol)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -56,6 +56,8 @@ from skimo_cli.engine.distributions import (
     standard_normal,
     standard_tanh_normal,
 )
+from skimo_cli.engine.fused_bc import fused_bc
+from skimo_cli.engine.skills import SkillEncoderMLP
 from skimo_cli.engine.world_model import SkiMoModel
 from skimo_cli.presets.schema import PretrainConfig
 
@@ -139,8 +141,16 @@ def pretrain_loss(
     s = model.preprocess(obs)  # [B, NH+1, obs_dim]; also the reconstruction target (§6.4)
     acts = actions.reshape(b, n, big_h, actions.shape[-1])  # [B, N, H, A]
 
-    # §2.2.1: e_k = E^L(s_k), k < NH (s_NH is never an LL input), one matmul chain over B*NH rows.
-    e = model.ll_encoder(s[:, : n * big_h]).reshape(b, n, big_h, -1)  # [B, N, H, d_h]
+    # §2.2.1: e_k = E^L(s_k), k < NH (s_NH is never an LL input). With the MLP skill encoder,
+    # which reads only e_{tH}, E^L runs here on the N skill-start states and L_BC below runs
+    # E^L and pi^L over all B*NH steps in one fused, chunked pass (fused_bc.py; same values).
+    fuse_bc = isinstance(model.skill_encoder, SkillEncoderMLP) and (
+        model.ll_encoder.mlp.activation == model.ll_policy.mlp.activation != "silu"
+    )
+    if fuse_bc:
+        e = model.ll_encoder(s[:, 0 : n * big_h : big_h]).unsqueeze(2)  # [B, N, 1, d_h]
+    else:
+        e = model.ll_encoder(s[:, : n * big_h]).reshape(b, n, big_h, -1)  # [B, N, H, d_h]
 
     # §2.2.2: q(z_t | a_{tH:tH+H}, e_{tH..}) for all B*N skills at once; z_t ~ q by rsample.
     q = model.skill_posterior(acts, e)  # [B, N, Z]
@@ -174,8 +184,19 @@ def pretrain_loss(
     model_loss = scale_grad(cfg.recon_coef * recon + cfg.consistency_coef * consistency, 1.0 / n)
 
     # L_BC: MSE of pi^L's mode tanh(mu) against a_k, z_t broadcast over the H steps of skill t.
-    a_hat = model.ll_policy.forward_skills(e, z).mode  # [B, N, H, A]
-    bc = (a_hat - acts).square().mean()
+    if fuse_bc:
+        a_dim = acts.shape[-1]
+        bc = fused_bc(
+            model.ll_encoder.mlp,
+            model.ll_policy.mlp,
+            model.ll_policy.head.mean_bound,
+            s[:, : n * big_h].reshape(b * n * big_h, -1),
+            z.reshape(b * n, -1),
+            acts.reshape(b * n * big_h, a_dim),
+        )
+    else:
+        a_hat = model.ll_policy.forward_skills(e, z).mode  # [B, N, H, A]
+        bc = (a_hat - acts).square().mean()
 
     # L_KL and L_SP: Monte-Carlo KLs from q's K samples (noise[1:]), or the closed form.
     h_prior = h[:, :n] if joint else h[:, :n].detach()  # h_t, t < N

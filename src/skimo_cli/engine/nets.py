@@ -52,20 +52,29 @@ def default_linear_init_(weight: Tensor, bias: Tensor, generator: torch.Generato
 
 
 # ------------------------------------------------------------------------------------------------
-# Activations. ELU is computed as max(x, exp(min(x, 0)) - 1): identical to ELU(alpha=1) up to
+# Activations. ELU is computed from exp(x) - 1 (see _elu_): identical to ELU(alpha=1) up to
 # 6e-8 absolute, and ~2.5x faster than F.elu on our CPU build (its expm1 path is slow).
 
 
-def _elu_(x: Tensor) -> Tensor:
-    t = torch.clamp_max(x, 0.0).exp_().sub_(1.0)
-    return torch.maximum(x, t, out=x)
+def _elu_(x: Tensor, buf: Tensor | None = None) -> Tensor:
+    """ELU in place as clamp(x, 0, e^x - 1) (3 passes): for x > 0, e^x - 1 >= x (e^x may be
+    inf); for x <= 0, e^x - 1 <= 0 = min and clamp returns max. ``buf``: scratch of x's shape
+    (allocated when None)."""
+    t = torch.exp(x, out=buf).sub_(1.0)
+    return torch.clamp(x, min=x.new_zeros(()), max=t, out=x)
 
 
-def _act_inplace(name: str) -> Callable[[Tensor], Tensor]:
+def _act_inplace(name: str) -> Callable[..., Tensor]:
+    """In-place activation ``f(x, buf=None)``; ``buf`` is optional scratch of x's shape.
+
+    Reusing one scratch buffer per chunk matters on CPU: a fresh allocation lands on
+    cache-cold memory, and its first writes cost more than the element-wise op itself
+    (measured: clamp_max on a [1020, 128] chunk 64 us into a new tensor, 25 us into a reused one).
+    """
     return {
         "elu": _elu_,
-        "relu": torch.relu_,
-        "tanh": torch.tanh_,
+        "relu": lambda x, buf=None: torch.relu_(x),
+        "tanh": lambda x, buf=None: torch.tanh_(x),
     }[name]
 
 
@@ -96,11 +105,11 @@ def activation_fn(name: str) -> Callable[[Tensor], Tensor]:
     return {"relu": torch.relu, "tanh": torch.tanh, "silu": torch.nn.functional.silu}[name]
 
 
-CHUNK_ELEMS = 1 << 19  # elements of a chunk's widest activation (2 MiB of float32)
+CHUNK_ELEMS = 1 << 17  # elements of a chunk's widest activation (512 KiB of float32)
 
 
 def _chunk_rows(x: Tensor, widths: list[int]) -> int:
-    """Rows per chunk so that one chunk's widest activation is ~2 MiB (stays in L2)."""
+    """Rows per chunk so that one chunk's widest activation is ~512 KiB (a few stay in L2)."""
     if x.device.type != "cpu":
         return max(1, x.shape[0])
     return max(256, CHUNK_ELEMS // max(widths))
@@ -110,16 +119,19 @@ def _chunk_rows(x: Tensor, widths: list[int]) -> int:
 # Fused, chunked MLP forward/backward
 
 
-def _mul_act_grad(name: str, g: Tensor, out: Tensor) -> Tensor:
-    """g * act'(pre), with act' written as a function of the activation's *output* (2 passes)."""
+def _mul_act_grad(name: str, g: Tensor, out: Tensor, buf: Tensor | None = None) -> Tensor:
+    """g * act'(pre), with act' written as a function of the activation's *output* (2 passes).
+
+    The result goes into ``buf`` (g's shape, not g itself) when given, else a new tensor.
+    """
     if name == "elu":  # out > 0: 1;  out <= 0: exp(pre) = out + 1  ->  g * (1 + min(out, 0))
-        t = torch.clamp_max(out, 0.0)
+        t = torch.clamp_max(out, 0.0, out=buf)
         return torch.addcmul(g, g, t, out=t)
     if name == "tanh":  # 1 - out^2
-        t = torch.square(out)
+        t = torch.square(out, out=buf)
         return torch.addcmul(g, g, t, value=-1.0, out=t)
     if name == "relu":
-        return g * (out > 0)
+        return torch.mul(g, out > 0, out=buf)
     raise ValueError(f"no output-form derivative for {name!r}")
 
 
@@ -147,22 +159,30 @@ class _FusedMLP(torch.autograd.Function):
         out_chunks = [o.split(chunk) for o in outs] if outs is not None else None
         final_chunks = final.split(chunk)
         gbias_chunks = biases[0].split(chunk // group) if group else None
+        # Chunk-sized scratch reused by every chunk (fresh allocations are cache-cold, see
+        # _act_inplace): the activation's temporary, and two ping-pong layer outputs without grad.
+        rows_max = min(chunk, m)
+        width = max(w.shape[1] for w in weights)
+        scratch = x.new_empty(rows_max * width)
+        ping = [x.new_empty(rows_max * width) for _ in range(2)] if outs is None else None
         for c, h in enumerate(x.split(chunk)):
+            rows = h.shape[0]
             for i in range(n):
+                cols = weights[i].shape[1]
                 if out_chunks is not None:
                     dst = out_chunks[i][c]
                 elif i == n - 1:
                     dst = final_chunks[c]
                 else:
-                    dst = x.new_empty(h.shape[0], weights[i].shape[1])
+                    dst = ping[i % 2][: rows * cols].view(rows, cols)
+                torch.mm(h, weights[i], out=dst)
                 if i == 0 and gbias_chunks is not None:  # per-group bias, broadcast over rows
-                    torch.mm(h, weights[0], out=dst)
-                    dst.view(-1, group, dst.shape[1]).add_(gbias_chunks[c][:, None, :])
-                else:
-                    torch.addmm(biases[i], h, weights[i], out=dst)
+                    dst.view(-1, group, cols).add_(gbias_chunks[c][:, None, :])
+                else:  # mm, then the bias: addmm (a beta=1 GEMM) ran 10-30% slower here
+                    dst.add_(biases[i])
                 h = dst
                 if i < n - 1:
-                    act_(h)
+                    act_(h, scratch[: rows * cols].view(rows, cols))
         if need_grad:
             ctx.save_for_backward(x, *outs[:-1], *weights)
         ctx.act, ctx.chunk, ctx.n, ctx.group = act, chunk, n, group
@@ -176,7 +196,7 @@ class _FusedMLP(torch.autograd.Function):
         x, hidden, weights = saved[0], saved[1:n], saved[n:]
         w_t = [w.T for w in weights]
         in_chunks = [t.split(chunk) for t in (x, *hidden)]  # inputs of Linear i, by chunk
-        grad_chunks = grad_out.split(chunk)
+        grad_chunks = grad_out.contiguous().split(chunk)
         num = len(grad_chunks)
         gw = [torch.zeros_like(w) for w in weights]
         gb_part = [w.new_empty(num, w.shape[1]) for w in weights]  # per-chunk bias-grad sums
@@ -184,18 +204,27 @@ class _FusedMLP(torch.autograd.Function):
         gb0_chunks = gb0.split(chunk // group) if gb0 is not None else None
         gx = torch.empty_like(x) if ctx.needs_input_grad[0] else None
         gx_chunks = gx.split(chunk) if gx is not None else None
+        # Two chunk-sized buffers, reused: each op reads g from one and writes the other.
+        rows_max = grad_chunks[0].shape[0]
+        width = max(w.shape[0] for w in weights)
+        bufs = [x.new_empty(rows_max * width) for _ in range(2)]
         for c in range(num):
             g = grad_chunks[c]
+            rows, k = g.shape[0], 0
             for i in range(n - 1, -1, -1):
-                if i < n - 1:  # through the activation (g is our own temporary here)
-                    g = _mul_act_grad(act, g, in_chunks[i + 1][c])
+                if i < n - 1:  # through the activation
+                    cols = g.shape[1]
+                    dst = bufs[k][: rows * cols].view(rows, cols)
+                    g, k = _mul_act_grad(act, g, in_chunks[i + 1][c], dst), 1 - k
                 gw[i].addmm_(in_chunks[i][c].T, g)
                 if i == 0 and gb0_chunks is not None:
-                    torch.sum(g.reshape(-1, group, g.shape[1]), dim=1, out=gb0_chunks[c])
+                    torch.sum(g.view(-1, group, g.shape[1]), dim=1, out=gb0_chunks[c])
                 else:
                     torch.sum(g, 0, out=gb_part[i][c])
                 if i > 0:
-                    g = g @ w_t[i]
+                    cols = w_t[i].shape[1]
+                    dst = bufs[k][: rows * cols].view(rows, cols)
+                    g, k = torch.mm(g, w_t[i], out=dst), 1 - k
                 elif gx_chunks is not None:
                     torch.mm(g, w_t[0], out=gx_chunks[c])
         gb = [

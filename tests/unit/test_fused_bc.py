@@ -1,0 +1,87 @@
+"""The fused, chunked L_BC (engine/fused_bc.py) equals plain autograd, value and gradients."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from skimo_cli.engine import build_model
+from skimo_cli.engine import fused_bc as fb
+from skimo_cli.engine.losses import pretrain_loss
+from skimo_cli.engine.nets import MLP
+from skimo_cli.presets import load_preset
+from tests.unit.test_pretrain_loss import gen, make_batch, reference_loss
+
+
+def plain_bc(enc: MLP, pol: MLP, bound: float, s, z, acts, horizon: int):
+    e = enc._plain(s)
+    zz = z.repeat_interleave(horizon, 0)
+    raw = pol._plain(torch.cat([e, zz], -1))
+    m = raw[:, : acts.shape[1]]
+    return (torch.tanh(bound * torch.tanh(m / bound)) - acts).square().mean()
+
+
+@pytest.mark.parametrize("act", ["elu", "relu", "tanh"])
+@pytest.mark.parametrize("chunk", [30, 1024])  # 30: chunks of 3 skills, a shorter last chunk
+def test_value_and_every_gradient_match_plain_autograd(act, chunk, monkeypatch) -> None:
+    monkeypatch.setattr(fb, "CHUNK_ROWS", chunk)
+    g = gen(1)
+    horizon, groups, obs_dim, d_h, z_dim, a_dim = 10, 20, 5, 16, 4, 3
+    enc = MLP(obs_dim, d_h, 24, 4, act, generator=g)
+    pol = MLP(d_h + z_dim, 2 * a_dim, 24, 3, act, generator=g)
+    s = torch.randn(groups * horizon, obs_dim, generator=g)
+    acts = torch.rand(groups * horizon, a_dim, generator=g) * 2 - 1
+    z = (torch.rand(groups, z_dim, generator=g) * 2 - 1).requires_grad_()
+    params = [*enc.parameters(), *pol.parameters(), z]
+
+    fused = fb.fused_bc(enc, pol, 2.0, s, z, acts)
+    g_fused = torch.autograd.grad(3.0 * fused, params)  # a non-unit incoming gradient
+    ref = plain_bc(enc, pol, 2.0, s, z, acts, horizon)
+    g_ref = torch.autograd.grad(3.0 * ref, params)
+
+    torch.testing.assert_close(fused, ref, rtol=1e-6, atol=1e-7)
+    for a, b in zip(g_fused, g_ref, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+    # the log-std half of pi^L's output does not enter L_BC: its last-layer columns get 0
+    last = next(i for i, p in enumerate(params) if p is pol.layers[-1].weight)
+    assert torch.count_nonzero(g_fused[last][:, a_dim:]) == 0
+
+
+def test_no_grad_forward_and_bad_inputs() -> None:
+    g = gen(2)
+    enc, pol = MLP(4, 8, 8, 2, "elu", generator=g), MLP(10, 4, 8, 2, "elu", generator=g)
+    s, acts, z = torch.randn(30, 4), torch.rand(30, 2), torch.rand(3, 2)
+    with torch.no_grad():
+        value = fb.fused_bc(enc, pol, 5.0, s, z, acts)
+    torch.testing.assert_close(value, plain_bc(enc, pol, 5.0, s, z, acts, 10))
+    with pytest.raises(ValueError, match="equal skill groups"):
+        fb.fused_bc(enc, pol, 5.0, s[:29], z, acts[:29])
+    silu = MLP(4, 8, 8, 2, "silu", generator=g)
+    with pytest.raises(ValueError, match="activation"):
+        fb.fused_bc(silu, pol, 5.0, s, z, acts)
+
+
+def test_pretrain_loss_gradients_equal_the_literal_reference() -> None:
+    """Maze takes the fused path; every parameter's gradient of Eq. 5 (joint training) matches
+    the literal per-step loss of test_pretrain_loss.py, 1/N hook included."""
+    preset = load_preset("maze", ["debug"])
+    model, cfg = build_model(preset), preset.pretrain
+    batch = make_batch(preset, 8)
+    params = [p for p in model.parameters() if p.requires_grad]
+    losses, _ = pretrain_loss(model, batch, cfg, gen(3))
+    got = torch.autograd.grad(losses.total, params, allow_unused=True)
+    ref = reference_loss(model, batch, cfg, 3)
+    assert cfg.joint_training
+    n = cfg.num_skills
+    total = (
+        (cfg.recon_coef * ref["loss/recon"] + cfg.consistency_coef * ref["loss/consistency"]) / n
+        + cfg.bc_coef * ref["loss/bc"]
+        + cfg.encoder_kl_coef * ref["loss/encoder_kl"]
+        + cfg.prior_coef * ref["loss/prior_kl"]
+    )
+    want = torch.autograd.grad(total, params, allow_unused=True)
+    for p, a, b in zip(params, got, want, strict=True):
+        if b is None:
+            assert a is None or torch.count_nonzero(a) == 0, p.shape
+            continue
+        torch.testing.assert_close(a, b, rtol=2e-4, atol=2e-6)
