@@ -28,7 +28,7 @@ from torch import Tensor
 
 from skimo_cli.engine.nets import MLP, _act_inplace, _mul_act_grad
 
-CHUNK_ROWS = 1024  # rows per chunk: ~5 MB of activations (both MLPs), measured best of 256-4096
+CHUNK_ROWS = 1024  # rows per chunk and thread: ~5 MB of activations (both MLPs); best of 256-4096
 
 
 class _PingPong:
@@ -185,6 +185,8 @@ def fused_bc(
     params = [
         p for mlp in (encoder, policy) for layer in mlp.layers for p in (layer.weight, layer.bias)
     ]
-    chunk = CHUNK_ROWS if s.device.type == "cpu" else m_rows
+    # CPU: CHUNK_ROWS per thread (each thread's share of a chunk stays in its own core's cache;
+    # at 2 threads 2,048-row chunks measured 58 % of peak against 51 % for 1,024).
+    chunk = CHUNK_ROWS * torch.get_num_threads() if s.device.type == "cpu" else m_rows
     meta = (encoder.activation, chunk, float(mean_bound), len(encoder.layers))
     return _FusedBC.apply(s.contiguous(), z, actions.contiguous(), meta, *params)

@@ -81,14 +81,15 @@ def _act_inplace(name: str) -> Callable[..., Tensor]:
 class _ELU(torch.autograd.Function):
     """ELU (alpha = 1) with a two-pass backward: elu'(x) = 1 + min(elu(x), 0).
 
-    Same forward values as ``max(x, exp(min(x, 0)) - 1)``; autograd through that formula costs
-    about 8 element-wise passes in the backward, this one 2 (measured: the downstream update's
-    critic backward roughly halves, benchmarks/rl_update.py).
+    Forward: clamp(x, 0, e^x - 1) in 3 passes (as ``_elu_``); autograd through such a formula
+    costs about 8 element-wise passes in the backward, this one 2 (measured: the downstream
+    update's critic backward roughly halves, benchmarks/rl_update.py).
     """
 
     @staticmethod
     def forward(ctx, x: Tensor) -> Tensor:  # type: ignore[override]
-        out = torch.maximum(x, torch.exp(torch.clamp_max(x, 0.0)) - 1.0)
+        out = torch.exp(x).sub_(1.0)  # clamp(x, 0, e^x - 1) = ELU(x), see _elu_
+        torch.clamp(x, min=x.new_zeros(()), max=out, out=out)
         ctx.save_for_backward(out)
         return out
 
@@ -112,7 +113,7 @@ def _chunk_rows(x: Tensor, widths: list[int]) -> int:
     """Rows per chunk so that one chunk's widest activation is ~512 KiB (a few stay in L2)."""
     if x.device.type != "cpu":
         return max(1, x.shape[0])
-    return max(256, CHUNK_ELEMS // max(widths))
+    return max(256, CHUNK_ELEMS * torch.get_num_threads() // max(widths))
 
 
 # ------------------------------------------------------------------------------------------------
