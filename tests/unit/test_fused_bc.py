@@ -59,6 +59,8 @@ def test_no_grad_forward_and_bad_inputs() -> None:
     silu = MLP(4, 8, 8, 2, "silu", generator=g)
     with pytest.raises(ValueError, match="activation"):
         fb.fused_bc(silu, pol, 5.0, s, z, acts)
+    with pytest.raises(ValueError, match="2 Linear layers"):
+        fb.fused_bc(enc, MLP(10, 4, 8, 1, "elu", generator=g), 5.0, s, z, acts)
 
 
 def test_pretrain_loss_gradients_equal_the_literal_reference() -> None:

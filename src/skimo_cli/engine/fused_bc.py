@@ -19,9 +19,15 @@ autograd, gradients of every parameter and of z). What it needs: the skill encod
 read E^L's output of the steps (the Maze MLP encoder reads only e_{tH}, computed separately
 with ordinary autograd, so E^L's gradient is the sum of both paths); activations elu, relu or
 tanh (the derivative is recovered from the output). ``pretrain_loss`` decides when to use it.
+
+With T torch threads a chunk has T * CHUNK_ROWS rows (each op splits it across the threads).
+Running T row ranges in T Python threads with one intra-op thread each was tried: no faster on
+our 2-core host (55 % vs 54 % of the 2-thread peak), so it is not done.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
@@ -43,119 +49,161 @@ class _PingPong:
         return flat[: rows * cols].view(rows, cols)
 
 
+@dataclass
+class _Weights:
+    """The two MLPs' parameters as the kernel reads them (see :class:`_FusedBC`)."""
+
+    act: str
+    bound: float
+    enc_w: list[Tensor]
+    enc_b: list[Tensor]
+    pol_w: list[Tensor]  # pi^L's first weight here is its e part W[:d_h]
+    pol_b: list[Tensor]  # pi^L's first bias is folded into the per-skill group bias
+    group_bias: Tensor  # [G, u]: z @ W[d_h:] + b_1
+    horizon: int
+    a_dim: int
+    scale: float  # dL/d(mode) = scale * diff (mean of squares over M*A)
+    enc_wt: list[Tensor] = field(default_factory=list)
+    pol_wt: list[Tensor] = field(default_factory=list)
+    last_m_t: Tensor | None = None  # [A, u]: the m half of pi^L's last weight, transposed
+
+
+@dataclass
+class _Part:
+    """One row range's loss sum and gradient accumulators."""
+
+    loss: Tensor
+    enc_w: list[Tensor]
+    enc_b: list[Tensor]
+    pol_w: list[Tensor]  # [0]: the e part of layer 1
+    pol_b: list[Tensor]  # biases of layers 2..n (layer 1's is in the group bias)
+    last_m: Tensor  # [u, A]: gradient of the m half of pi^L's last weight
+
+
+def _run_part(
+    w: _Weights, s: Tensor, actions: Tensor, r0: int, r1: int, chunk: int, grad: bool,
+    g_group: Tensor | None,
+) -> _Part:  # fmt: skip
+    """Rows [r0, r1) (skill-aligned) in chunks: forward, loss, and with ``grad`` the backward,
+    accumulating into a fresh :class:`_Part` and writing dL/d(group bias) rows into g_group."""
+    act_ = _act_inplace(w.act)
+    horizon, a_dim = w.horizon, w.a_dim
+    n_e, n_p = len(w.enc_w), len(w.pol_w)
+    new = s.new_zeros
+    part = _Part(
+        new(()),
+        [torch.zeros_like(x) for x in w.enc_w] if grad else [],
+        [torch.zeros_like(x) for x in w.enc_b] if grad else [],
+        [torch.zeros_like(x) for x in w.pol_w[:-1]] if grad else [],
+        [torch.zeros_like(x) for x in w.pol_b[1:-1]] + [new(a_dim)] if grad else [],
+        new(w.pol_w[-1].shape[0], a_dim) if grad else new(0),
+    )
+    # One set of chunk-sized buffers, reused by every chunk (see nets._act_inplace: fresh
+    # allocations are cache-cold). enc_out[i] / pol_out[i]: output of Linear i.
+    rows_max = min(chunk, r1 - r0)
+    enc_out = [s.new_empty(rows_max, x.shape[1]) for x in w.enc_w]
+    pol_out = [s.new_empty(rows_max, x.shape[1]) for x in w.pol_w]
+    width = max(x.shape[1] for x in (*w.enc_w, *w.pol_w))
+    scratch = s.new_empty(rows_max * width)
+    nxt = _PingPong(s.new_empty(rows_max * width), s.new_empty(rows_max * width)).next
+    for start in range(r0, r1, chunk):
+        stop = min(start + chunk, r1)
+        rows, g0, g1 = stop - start, start // horizon, stop // horizon
+        # --- forward: E^L then pi^L; keep every Linear's input (the chunk stays in cache)
+        enc_in = [s[start:stop]]
+        for i in range(n_e):
+            h = torch.mm(enc_in[i], w.enc_w[i], out=enc_out[i][:rows]).add_(w.enc_b[i])
+            if i < n_e - 1:
+                act_(h, scratch[: rows * h.shape[1]].view(rows, -1))
+            enc_in.append(h)
+        pol_in = [enc_in.pop()]  # e = E^L(s), no output activation
+        y = torch.mm(pol_in[0], w.pol_w[0], out=pol_out[0][:rows])
+        y.view(g1 - g0, horizon, -1).add_(w.group_bias[g0:g1, None, :])
+        for i in range(1, n_p):
+            act_(y, scratch[: rows * y.shape[1]].view(rows, -1))
+            pol_in.append(y)
+            y = torch.mm(y, w.pol_w[i], out=pol_out[i][:rows]).add_(w.pol_b[i])
+        # --- loss: mode = tanh(loc), loc = b * tanh(m / b)  (gaussian_head)
+        t = torch.tanh(y[:, :a_dim] / w.bound)  # [rows, A]
+        mode = torch.tanh(t * w.bound)
+        diff = mode - actions[start:stop]
+        part.loss += diff.square().sum()
+        if not grad:
+            continue
+        # dL/dm = scale * diff * (1 - mode^2) * (1 - t^2); the log-std half gets 0.
+        g_m = diff.mul_(w.scale).mul_(1.0 - mode.square_()).mul_(1.0 - t.square_())
+        part.last_m.addmm_(pol_in[-1].T, g_m)
+        part.pol_b[-1] += g_m.sum(0)
+        # g lives in one of the two ping-pong buffers; each op writes to the other.
+        g = torch.mm(g_m, w.last_m_t, out=nxt(rows, w.last_m_t.shape[1]))
+        for i in range(n_p - 2, -1, -1):  # through act, then Linear i of pi^L
+            g = _mul_act_grad(w.act, g, pol_in[i + 1], nxt(rows, g.shape[1]))
+            part.pol_w[i].addmm_(pol_in[i].T, g)
+            if i == 0:
+                torch.sum(g.view(g1 - g0, horizon, -1), dim=1, out=g_group[g0:g1])
+            else:
+                part.pol_b[i - 1] += g.sum(0)
+            g = torch.mm(g, w.pol_wt[i], out=nxt(rows, w.pol_wt[i].shape[1]))
+        # g = dL/de for the chunk; E^L backward (no activation after its last layer)
+        for i in range(n_e - 1, -1, -1):
+            if i < n_e - 1:
+                g = _mul_act_grad(w.act, g, enc_in[i + 1], nxt(rows, g.shape[1]))
+            part.enc_w[i].addmm_(enc_in[i].T, g)
+            part.enc_b[i] += g.sum(0)
+            if i > 0:
+                g = torch.mm(g, w.enc_wt[i], out=nxt(rows, w.enc_wt[i].shape[1]))
+    return part
+
+
 class _FusedBC(torch.autograd.Function):
     """forward(s [M, o], z [G, Z], a [M, A], meta, *E^L params, *pi^L params) -> L_BC (scalar).
 
-    meta = (act, chunk, mean_bound, n_enc). Row r belongs to skill r // (M / G). Parameters are
-    (W_1, b_1, ..., W_n, b_n) of E^L then of pi^L, weights ``[in, out]``; pi^L's first weight
-    has d_h + Z input rows (e part first, as ``LowLevelPolicy`` concatenates [e; z]).
+    meta = (act, chunk, mean_bound, n_enc). Row r belongs to skill r // (M / G). Parameters
+    are (W_1, b_1, ..., W_n, b_n) of E^L then of pi^L, weights ``[in, out]``; pi^L's first
+    weight has d_h + Z input rows (e part first, as ``LowLevelPolicy`` concatenates [e; z]).
     """
 
     @staticmethod
     def forward(ctx, s, z, actions, meta, *params):  # type: ignore[override]
         act, chunk, bound, n_enc = meta
-        enc_w, enc_b = params[0 : 2 * n_enc : 2], params[1 : 2 * n_enc : 2]
-        pol_w, pol_b = params[2 * n_enc :: 2], params[2 * n_enc + 1 :: 2]
+        enc_w, enc_b = list(params[0 : 2 * n_enc : 2]), list(params[1 : 2 * n_enc : 2])
+        pol_w, pol_b = list(params[2 * n_enc :: 2]), list(params[2 * n_enc + 1 :: 2])
         m_rows, a_dim = actions.shape
         groups = z.shape[0]
         horizon = m_rows // groups
         d_h = enc_w[-1].shape[1]
-        act_ = _act_inplace(act)
-        need = ctx.needs_input_grad
-        grad = any(need)
+        grad = any(ctx.needs_input_grad)
         # pi^L's first layer: [e; z] @ W + b = e @ W[:d_h] + (z @ W[d_h:] + b), per skill.
-        w0e, w0z = pol_w[0][:d_h], pol_w[0][d_h:]
-        group_bias = torch.addmm(pol_b[0], z, w0z)  # [G, u]
-        chunk = max(horizon, chunk - chunk % horizon)
-        scale = 2.0 / (m_rows * a_dim)  # d/d(mode) of the mean of squares
-        total = s.new_zeros(())
-        n_e, n_p = len(enc_w), len(pol_w)
+        w0z = pol_w[0][d_h:]
+        w = _Weights(
+            act, bound, enc_w, enc_b, [pol_w[0][:d_h], *pol_w[1:]], pol_b,
+            torch.addmm(pol_b[0], z, w0z), horizon, a_dim, 2.0 / (m_rows * a_dim),
+        )  # fmt: skip
         if grad:
-            g_enc_w = [torch.zeros_like(w) for w in enc_w]
-            g_pol_w = [torch.zeros_like(w) for w in pol_w]
-            g_enc_b = [torch.zeros_like(b) for b in enc_b]
-            g_pol_b = [torch.zeros_like(b) for b in pol_b[1:]]
-            g_group = torch.empty_like(group_bias)  # dL/d(group bias), [G, u]
-            enc_wt = [w.T for w in enc_w]
-            pol_wt = [w0e.T] + [w.T for w in pol_w[1:]]
+            w.enc_wt = [x.T for x in enc_w]
+            w.pol_wt = [x.T for x in w.pol_w]
             # the m half of pi^L's last layer (the log-std half gets no gradient), contiguous:
             # MKL was ~10x slower on the strided [:, :A] views of [u, 2A] than on a copy
-            g_last_w = pol_w[-1].new_zeros(pol_w[-1].shape[0], a_dim)
-            pol_last_t = pol_w[-1][:, :a_dim].T.contiguous()
-        # One set of chunk-sized buffers, reused by every chunk (see nets._act_inplace: fresh
-        # allocations are cache-cold). enc_out[i] / pol_out[i]: output of Linear i.
-        rows_max = min(chunk, m_rows)
-        enc_out = [s.new_empty(rows_max, w.shape[1]) for w in enc_w]
-        pol_out = [s.new_empty(rows_max, w.shape[1]) for w in pol_w]
-        width = max(w.shape[1] for w in (*enc_w, *pol_w))
-        scratch = s.new_empty(rows_max * width)
-        pingpong = _PingPong(s.new_empty(rows_max * width), s.new_empty(rows_max * width))
-
-        def buf(flat: Tensor, rows: int, cols: int) -> Tensor:
-            return flat[: rows * cols].view(rows, cols)
-
-        for start in range(0, m_rows, chunk):
-            stop = min(start + chunk, m_rows)
-            rows, g0, g1 = stop - start, start // horizon, stop // horizon
-            # --- forward: E^L then pi^L; keep every Linear's input (the chunk stays in cache)
-            enc_in = [s[start:stop]]
-            for i in range(n_e):
-                h = torch.mm(enc_in[i], enc_w[i], out=enc_out[i][:rows]).add_(enc_b[i])
-                if i < n_e - 1:
-                    act_(h, buf(scratch, rows, h.shape[1]))
-                enc_in.append(h)
-            pol_in = [enc_in.pop()]  # e = E^L(s), no output activation
-            y = torch.mm(pol_in[0], w0e, out=pol_out[0][:rows])
-            y.view(g1 - g0, horizon, -1).add_(group_bias[g0:g1, None, :])
-            for i in range(1, n_p):
-                act_(y, buf(scratch, rows, y.shape[1]))
-                pol_in.append(y)
-                y = torch.mm(y, pol_w[i], out=pol_out[i][:rows]).add_(pol_b[i])
-            # --- loss: mode = tanh(loc), loc = b * tanh(m / b)  (gaussian_head)
-            t = torch.tanh(y[:, :a_dim] / bound)  # [rows, A]
-            mode = torch.tanh(t * bound)
-            diff = mode - actions[start:stop]
-            total += diff.square().sum()
-            if not grad:
-                continue
-            # dL/dm = scale * diff * (1 - mode^2) * (1 - t^2); the log-std half gets 0.
-            g_m = diff.mul_(scale).mul_(1.0 - mode.square_()).mul_(1.0 - t.square_())
-            g_last_w.addmm_(pol_in[-1].T, g_m)
-            g_pol_b[-1][:a_dim] += g_m.sum(0)
-            # g lives in one of the two ping-pong buffers; each op writes to the other.
-            nxt = pingpong.next
-            g = torch.mm(g_m, pol_last_t, out=nxt(rows, pol_last_t.shape[1]))
-            for i in range(n_p - 2, -1, -1):  # through act, then Linear i of pi^L
-                g = _mul_act_grad(act, g, pol_in[i + 1], nxt(rows, g.shape[1]))
-                if i == 0:
-                    g_pol_w[0][:d_h].addmm_(pol_in[0].T, g)
-                    torch.sum(g.view(g1 - g0, horizon, -1), dim=1, out=g_group[g0:g1])
-                else:
-                    g_pol_w[i].addmm_(pol_in[i].T, g)
-                    g_pol_b[i - 1] += g.sum(0)
-                g = torch.mm(g, pol_wt[i], out=nxt(rows, pol_wt[i].shape[1]))
-            # g = dL/de for the chunk; E^L backward (no activation after its last layer)
-            for i in range(n_e - 1, -1, -1):
-                if i < n_e - 1:
-                    g = _mul_act_grad(act, g, enc_in[i + 1], nxt(rows, g.shape[1]))
-                g_enc_w[i].addmm_(enc_in[i].T, g)
-                g_enc_b[i] += g.sum(0)
-                if i > 0:
-                    g = torch.mm(g, enc_wt[i], out=nxt(rows, enc_wt[i].shape[1]))
-        loss = total / (m_rows * a_dim)
+            w.last_m_t = pol_w[-1][:, :a_dim].T.contiguous()
+        g_group = torch.empty_like(w.group_bias) if grad else None  # dL/d(group bias) [G, u]
+        chunk = max(horizon, chunk - chunk % horizon)
+        first = _run_part(w, s, actions, 0, m_rows, chunk, grad, g_group)
+        loss = first.loss / (m_rows * a_dim)
         if grad:
+            assert g_group is not None
             # group bias = z @ W[d_h:] + b_1: its gradient reaches W[d_h:], b_1 and z.
-            g_pol_w[-1][:, :a_dim] = g_last_w
-            g_pol_w[0][d_h:] = z.T @ g_group
-            g_z = g_group @ w0z.T
+            g_w0 = torch.cat([first.pol_w[0], z.T @ g_group])
+            g_last = torch.zeros_like(pol_w[-1])
+            g_last[:, :a_dim] = first.last_m
+            g_last_b = torch.zeros_like(pol_b[-1])
+            g_last_b[:a_dim] = first.pol_b[-1]
+            g_pol_w = [g_w0, *first.pol_w[1:], g_last]
+            g_pol_b = [g_group.sum(0), *first.pol_b[:-1], g_last_b]
             grads = []
-            for w, b in zip(g_enc_w, g_enc_b, strict=True):
-                grads += [w, b]
-            grads += [g_pol_w[0], g_group.sum(0)]
-            for w, b in zip(g_pol_w[1:], g_pol_b, strict=True):
-                grads += [w, b]
+            for gw, gb in zip(first.enc_w + g_pol_w, first.enc_b + g_pol_b, strict=True):
+                grads += [gw, gb]
             ctx.grads = grads
-            ctx.g_z = g_z
+            ctx.g_z = g_group @ w0z.T
         return loss
 
     @staticmethod
@@ -169,7 +217,12 @@ class _FusedBC(torch.autograd.Function):
 
 
 def fused_bc(
-    encoder: MLP, policy: MLP, mean_bound: float, s: Tensor, z: Tensor, actions: Tensor
+    encoder: MLP,
+    policy: MLP,
+    mean_bound: float,
+    s: Tensor,
+    z: Tensor,
+    actions: Tensor,
 ) -> Tensor:
     """L_BC = mean (tanh(mean_bound * tanh(m / mean_bound)) - a)^2 over all rows and dims.
 
@@ -179,14 +232,16 @@ def fused_bc(
     """
     if encoder.activation != policy.activation or encoder.activation == "silu":
         raise ValueError("fused_bc needs one activation among elu, relu, tanh for both MLPs")
+    if len(policy.layers) < 2:
+        raise ValueError("fused_bc needs pi^L with at least 2 Linear layers")
     m_rows = s.shape[0]
     if m_rows % z.shape[0]:
         raise ValueError(f"{m_rows} rows do not split into {z.shape[0]} equal skill groups")
     params = [
         p for mlp in (encoder, policy) for layer in mlp.layers for p in (layer.weight, layer.bias)
     ]
-    # CPU: CHUNK_ROWS per thread (each thread's share of a chunk stays in its own core's cache;
-    # at 2 threads 2,048-row chunks measured 58 % of peak against 51 % for 1,024).
+    # CPU: CHUNK_ROWS per thread (at 2 threads 2,048-row chunks measured 58 % of the peak
+    # against 51 % for 1,024); elsewhere one chunk.
     chunk = CHUNK_ROWS * torch.get_num_threads() if s.device.type == "cpu" else m_rows
     meta = (encoder.activation, chunk, float(mean_bound), len(encoder.layers))
     return _FusedBC.apply(s.contiguous(), z, actions.contiguous(), meta, *params)

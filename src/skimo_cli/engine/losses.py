@@ -144,8 +144,10 @@ def pretrain_loss(
     # §2.2.1: e_k = E^L(s_k), k < NH (s_NH is never an LL input). With the MLP skill encoder,
     # which reads only e_{tH}, E^L runs here on the N skill-start states and L_BC below runs
     # E^L and pi^L over all B*NH steps in one fused, chunked pass (fused_bc.py; same values).
-    fuse_bc = isinstance(model.skill_encoder, SkillEncoderMLP) and (
-        model.ll_encoder.mlp.activation == model.ll_policy.mlp.activation != "silu"
+    fuse_bc = (
+        isinstance(model.skill_encoder, SkillEncoderMLP)
+        and model.ll_encoder.mlp.activation == model.ll_policy.mlp.activation != "silu"
+        and len(model.ll_policy.mlp.layers) >= 2
     )
     if fuse_bc:
         e = model.ll_encoder(s[:, 0 : n * big_h : big_h]).unsqueeze(2)  # [B, N, 1, d_h]
