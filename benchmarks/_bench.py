@@ -12,6 +12,7 @@ import os
 import platform
 import subprocess
 import time
+from importlib import metadata
 from pathlib import Path
 
 NOTE = "other processes may share the cores during the measurement"
@@ -26,6 +27,50 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or "unknown"
+
+
+def package_version(dist: str) -> str | None:
+    """The installed version of distribution ``dist``, or None."""
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def host_info(**extra) -> dict:
+    """CPU, core counts, platform and Python, plus ``extra`` (e.g. package versions)."""
+    try:
+        usable: int | None = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = os.cpu_count()
+    return {
+        "cpu_model": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "usable_cores": usable,
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        **extra,
+    }
+
+
+def time_steps(env, actions, *, reset_when_done: bool = True) -> float:
+    """Seconds to step ``env`` through ``actions`` after ``env.reset(seed=0)``, resetting at
+    episode ends (``reset_when_done``) or never (an unwrapped env that does not end)."""
+    env.reset(seed=0)
+    t = time.perf_counter()
+    for a in actions:
+        out = env.step(a)
+        if reset_when_done and (out[2] or out[3]):
+            env.reset()
+    return time.perf_counter() - t
+
+
+def time_resets(env, count: int, *, seeded: bool = False) -> float:
+    """Seconds for ``count`` resets of ``env`` (seeds 0..count-1 with ``seeded``)."""
+    t = time.perf_counter()
+    for i in range(count):
+        env.reset(seed=i) if seeded else env.reset()
+    return time.perf_counter() - t
 
 
 def machine_info(threads: int | list[int]) -> dict:
@@ -90,3 +135,10 @@ def write_report(out: str | Path, report: dict) -> None:
     if out:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+
+
+def print_rows(rows: list[tuple[str, str]]) -> None:
+    """Print (label, value) rows with the labels padded to one width."""
+    width = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"{k:<{width}}  {v}")

@@ -9,10 +9,8 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
-from importlib import metadata
 from pathlib import Path
 
 try:
@@ -23,33 +21,17 @@ except ImportError:  # running from a checkout without installing: use its src/
 import numpy as np
 
 # Runs as `python benchmarks/X.py`, so sys.path[0] is benchmarks/ and `_bench` imports.
-from _bench import NOTE, cpu_model, write_report
+from _bench import NOTE, host_info, package_version, time_resets, time_steps, write_report
 
 from skimo_cli.envs.calvin import CalvinEnv, missing_calvin_modules
 
 
-def _version(dist: str) -> str | None:
-    try:
-        return metadata.version(dist)
-    except metadata.PackageNotFoundError:
-        return None
-
-
 def machine_info() -> dict:
-    try:
-        usable: int | None = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
-    return {
-        "cpu_model": cpu_model(),
-        "cpu_count": os.cpu_count(),
-        "usable_cores": usable,
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "pybullet": _version("pybullet"),
-        "calvin_env": _version("calvin_env"),
-        "numpy": np.__version__,
-    }
+    return host_info(
+        pybullet=package_version("pybullet"),
+        calvin_env=package_version("calvin_env"),
+        numpy=np.__version__,
+    )
 
 
 def bench_steps(steps: int, resets: int) -> dict:
@@ -57,17 +39,8 @@ def bench_steps(steps: int, resets: int) -> dict:
     env = CalvinEnv()
     build_s = time.perf_counter() - t
     actions = np.random.default_rng(0).uniform(-1, 1, (steps, 7)).astype(np.float32)
-    env.reset(seed=0)
-    t = time.perf_counter()
-    for a in actions:
-        _, _, terminated, truncated, _ = env.step(a)
-        if terminated or truncated:
-            env.reset()
-    step_s = time.perf_counter() - t
-    t = time.perf_counter()
-    for i in range(resets):
-        env.reset(seed=i)
-    reset_s = time.perf_counter() - t
+    step_s = time_steps(env, actions)
+    reset_s = time_resets(env, resets, seeded=True)
     env.close()
     return {
         "build_seconds": round(build_s, 3),

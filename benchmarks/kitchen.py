@@ -23,7 +23,7 @@ except ImportError:  # running from a checkout without installing: use its src/
 import numpy as np
 
 # Runs as `python benchmarks/X.py`, so sys.path[0] is benchmarks/ and `_bench` imports.
-from _bench import NOTE, write_report
+from _bench import NOTE, print_rows, time_resets, time_steps, write_report
 from maze import machine_info
 
 import skimo_cli.envs  # noqa: F401  (MUJOCO_GL selection + registration, before mujoco)
@@ -34,29 +34,16 @@ def bench_env(steps: int, resets: int) -> dict:
 
     env = gym.make("skimo/Kitchen-v0")
     actions = np.random.default_rng(0).uniform(-1, 1, (steps, 9)).astype(np.float32)
-    env.reset(seed=0)
-    t = time.perf_counter()
-    for a in actions:
-        _, _, terminated, truncated, _ = env.step(a)
-        if terminated or truncated:
-            env.reset()
-    step_s = time.perf_counter() - t
+    step_s = time_steps(env, actions)
     raw = env.unwrapped
-    raw.reset(seed=0)
-    t = time.perf_counter()
-    for a in actions:
-        raw.step(a)
-    raw_s = time.perf_counter() - t
+    raw_s = time_steps(raw, actions, reset_when_done=False)
     # gymnasium-robotics' FrankaKitchen itself (what skimo's env wraps): the wrapper's cost
     inner = raw.kitchen
     t = time.perf_counter()
     for a in actions:
         inner.step(a.astype(np.float64))
     inner_s = time.perf_counter() - t
-    t = time.perf_counter()
-    for _ in range(resets):
-        env.reset()
-    reset_s = time.perf_counter() - t
+    reset_s = time_resets(env, resets)
     env.close()
     return {
         "steps": steps,
@@ -137,11 +124,8 @@ def main(argv: list[str] | None = None) -> int:
             else f"skipped: {r.get('skipped')}"
         )
         rows.append((f"render fps {size}x{size} {label} ({m['gl']['backend']})", value))
-    width = max(len(k) for k, _ in rows)
-    for k, v in rows:
-        print(f"{k:<{width}}  {v}")
+    print_rows(rows)
     write_report(args.out, result)
-    print(f"wrote {args.out}")
     return 0
 
 

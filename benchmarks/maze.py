@@ -9,11 +9,8 @@ the 3,046 of the full set (algorithm.md §9.6); ``--full-generation`` also times
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import time
-from importlib import metadata
 from pathlib import Path
 
 try:
@@ -24,38 +21,22 @@ except ImportError:  # running from a checkout without installing: use its src/
 import numpy as np
 
 # Runs as `python benchmarks/X.py`, so sys.path[0] is benchmarks/ and `_bench` imports.
-from _bench import cpu_model, write_report
+from _bench import host_info, package_version, print_rows, time_resets, time_steps, write_report
 
 import skimo_cli.envs  # noqa: F401  (MUJOCO_GL selection + registration, before mujoco)
 from skimo_cli.envs.gl import gl_status
 
 
-def _version(dist: str) -> str | None:
-    try:
-        return metadata.version(dist)
-    except metadata.PackageNotFoundError:
-        return None
-
-
 def machine_info() -> dict:
     import mujoco
 
-    try:
-        usable: int | None = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
-    return {
-        "cpu_model": cpu_model(),
-        "cpu_count": os.cpu_count(),
-        "usable_cores": usable,
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "mujoco": mujoco.__version__,
-        "gymnasium": _version("gymnasium"),
-        "gymnasium_robotics": _version("gymnasium-robotics"),
-        "numpy": np.__version__,
-        "gl": gl_status(),
-    }
+    return host_info(
+        mujoco=mujoco.__version__,
+        gymnasium=package_version("gymnasium"),
+        gymnasium_robotics=package_version("gymnasium-robotics"),
+        numpy=np.__version__,
+        gl=gl_status(),
+    )
 
 
 def bench_env(steps: int, resets: int) -> dict:
@@ -63,23 +44,10 @@ def bench_env(steps: int, resets: int) -> dict:
 
     env = gym.make("skimo/Maze-v0")
     actions = np.random.default_rng(0).uniform(-1, 1, (steps, 2)).astype(np.float32)
-    env.reset(seed=0)
-    t = time.perf_counter()
-    for a in actions:
-        _, _, terminated, truncated, _ = env.step(a)
-        if terminated or truncated:
-            env.reset()
-    step_s = time.perf_counter() - t
+    step_s = time_steps(env, actions)
     raw = env.unwrapped
-    raw.reset(seed=0)
-    t = time.perf_counter()
-    for a in actions:
-        raw.step(a)
-    raw_s = time.perf_counter() - t
-    t = time.perf_counter()
-    for _ in range(resets):
-        env.reset()
-    reset_s = time.perf_counter() - t
+    raw_s = time_steps(raw, actions, reset_when_done=False)
+    reset_s = time_resets(env, resets)
     env.close()
     return {
         "steps": steps,
@@ -178,12 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     if "generation_full" in result:
         g = result["generation_full"]
         rows.append(("generation 3,046 jobs=2 (measured)", f"{g['seconds']:.1f} s"))
-    width = max(len(k) for k, _ in rows)
-    for k, v in rows:
-        print(f"{k:<{width}}  {v}")
-
+    print_rows(rows)
     write_report(args.out, result)
-    print(f"wrote {args.out}")
     return 0
 
 
