@@ -86,6 +86,29 @@ def test_fused_mlp_gradients_match_autograd_over_many_chunks(act: str, small_chu
         torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-8)
 
 
+@pytest.mark.parametrize("act", ["elu", "relu", "tanh"])
+@pytest.mark.parametrize("rows", [40, 1500])  # the small-M path; one staged chunk
+def test_fused_mlp_single_chunk_paths_match_autograd(act: str, rows: int) -> None:
+    g = gen(5)
+    mlp = MLP(6 + 2, 5, 64, 4, act, generator=g).double()
+    x = torch.randn(rows // 10, 10, 6, generator=g, dtype=torch.float64, requires_grad=True)
+    extra = torch.randn(rows // 10, 2, generator=g, dtype=torch.float64, requires_grad=True)
+    up = torch.randn(rows // 10, 10, 5, generator=g, dtype=torch.float64)
+    assert (rows * 64 <= nets.LEAN_ELEMS) == (rows == 40)
+    assert rows <= nets._chunk_rows(x, [64])  # one chunk either way
+    wrt = [x, extra, *mlp.parameters()]
+    flat = torch.cat([x, extra[:, None].expand(-1, 10, 2)], -1)
+    for out, ref in (
+        (mlp(flat), mlp._plain(flat)),
+        (mlp.forward_grouped(x, extra), mlp._plain(flat)),  # per-group first-layer bias
+    ):
+        torch.testing.assert_close(out, ref, atol=1e-12, rtol=1e-10)
+        g_out = torch.autograd.grad((out * up).sum(), wrt)
+        g_ref = torch.autograd.grad((ref * up).sum(), wrt)
+        for a, b in zip(g_out, g_ref, strict=True):
+            torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-8)
+
+
 def test_fused_mlp_gradcheck_small() -> None:
     g = gen(3)
     mlp = MLP(3, 2, 4, 3, "elu", generator=g).double()

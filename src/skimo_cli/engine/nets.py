@@ -56,12 +56,24 @@ def default_linear_init_(weight: Tensor, bias: Tensor, generator: torch.Generato
 # 6e-8 absolute, and ~2.5x faster than F.elu on our CPU build (its expm1 path is slow).
 
 
+_ZEROS: dict[tuple[torch.dtype, torch.device], Tensor] = {}
+
+
+def _zero(like: Tensor) -> Tensor:
+    """A cached 0-dim zero of ``like``'s dtype and device (clamp's tensor ``min``)."""
+    key = (like.dtype, like.device)
+    z = _ZEROS.get(key)
+    if z is None:
+        z = _ZEROS[key] = torch.zeros((), dtype=like.dtype, device=like.device)
+    return z
+
+
 def _elu_(x: Tensor, buf: Tensor | None = None) -> Tensor:
     """ELU in place as clamp(x, 0, e^x - 1) (3 passes): for x > 0, e^x - 1 >= x (e^x may be
     inf); for x <= 0, e^x - 1 <= 0 = min and clamp returns max. ``buf``: scratch of x's shape
     (allocated when None)."""
     t = torch.exp(x, out=buf).sub_(1.0)
-    return torch.clamp(x, min=x.new_zeros(()), max=t, out=x)
+    return torch.clamp(x, min=_zero(x), max=t, out=x)
 
 
 def _act_inplace(name: str) -> Callable[..., Tensor]:
@@ -89,7 +101,7 @@ class _ELU(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: Tensor) -> Tensor:  # type: ignore[override]
         out = torch.exp(x).sub_(1.0)  # clamp(x, 0, e^x - 1) = ELU(x), see _elu_
-        torch.clamp(x, min=x.new_zeros(()), max=out, out=out)
+        torch.clamp(x, min=_zero(x), max=out, out=out)
         ctx.save_for_backward(out)
         return out
 
@@ -107,6 +119,7 @@ def activation_fn(name: str) -> Callable[[Tensor], Tensor]:
 
 
 CHUNK_ELEMS = 1 << 17  # elements of a chunk's widest activation (512 KiB of float32)
+LEAN_ELEMS = 1 << 16  # at most this many elements in the widest activation: the small-M path
 
 
 def _chunk_rows(x: Tensor, widths: list[int]) -> int:
@@ -154,6 +167,25 @@ class _FusedMLP(torch.autograd.Function):
         group = m // biases[0].shape[0] if biases[0].dim() == 2 else 0
         act_ = _act_inplace(act)
         need_grad = any(ctx.needs_input_grad)
+        ctx.act, ctx.chunk, ctx.n, ctx.group = act, chunk, n, group
+        ctx.bias0_shape = biases[0].shape
+        if m <= chunk and m * max(w.shape[1] for w in weights) <= LEAN_ELEMS:
+            # small M: whole tensors, no splitting or staging buffers (their set-up costs more
+            # than the cache-cold allocations it avoids at this size)
+            h, hidden = x, []
+            for i in range(n):
+                y = torch.mm(h, weights[i])
+                if i == 0 and group:
+                    y.view(-1, group, y.shape[1]).add_(biases[0][:, None, :])
+                else:
+                    y.add_(biases[i])
+                if i < n - 1:
+                    act_(y)
+                    hidden.append(y)
+                h = y
+            if need_grad:
+                ctx.save_for_backward(x, *hidden, *weights)
+            return h
         final = x.new_empty(m, weights[-1].shape[1])
         # Keep every layer's output for backward (or, without grad, chunk temporaries only).
         outs = [x.new_empty(m, w.shape[1]) for w in weights[:-1]] + [final] if need_grad else None
@@ -186,8 +218,6 @@ class _FusedMLP(torch.autograd.Function):
                     act_(h, scratch[: rows * cols].view(rows, cols))
         if need_grad:
             ctx.save_for_backward(x, *outs[:-1], *weights)
-        ctx.act, ctx.chunk, ctx.n, ctx.group = act, chunk, n, group
-        ctx.bias0_shape = biases[0].shape
         return final
 
     @staticmethod
@@ -196,6 +226,25 @@ class _FusedMLP(torch.autograd.Function):
         saved = ctx.saved_tensors
         x, hidden, weights = saved[0], saved[1:n], saved[n:]
         w_t = [w.T for w in weights]
+        if x.shape[0] <= chunk and x.shape[0] * max(w.shape[1] for w in weights) <= LEAN_ELEMS:
+            # the small-M path of forward: plain matmuls on whole tensors
+            ins = (x, *hidden)
+            g = grad_out.contiguous()
+            grads_w: list[Tensor | None] = [None] * (2 * n)
+            gx = None
+            for i in range(n - 1, -1, -1):
+                if i < n - 1:
+                    g = _mul_act_grad(act, g, ins[i + 1])
+                grads_w[2 * i] = torch.mm(ins[i].T, g)
+                if i == 0 and group:
+                    grads_w[1] = g.view(-1, group, g.shape[1]).sum(1)
+                else:
+                    grads_w[2 * i + 1] = g.sum(0)
+                if i > 0:
+                    g = torch.mm(g, w_t[i])
+                elif ctx.needs_input_grad[0]:
+                    gx = torch.mm(g, w_t[0])
+            return (gx, None, None, *grads_w)
         in_chunks = [t.split(chunk) for t in (x, *hidden)]  # inputs of Linear i, by chunk
         grad_chunks = grad_out.contiguous().split(chunk)
         num = len(grad_chunks)
