@@ -69,8 +69,8 @@ class _Weights:
 
 
 @dataclass
-class _Part:
-    """One row range's loss sum and gradient accumulators."""
+class _Sums:
+    """The loss sum and the gradient accumulators of one pass over the rows."""
 
     loss: Tensor
     enc_w: list[Tensor]
@@ -80,17 +80,17 @@ class _Part:
     last_m: Tensor  # [u, A]: gradient of the m half of pi^L's last weight
 
 
-def _run_part(
-    w: _Weights, s: Tensor, actions: Tensor, r0: int, r1: int, chunk: int, grad: bool,
-    g_group: Tensor | None,
-) -> _Part:  # fmt: skip
-    """Rows [r0, r1) (skill-aligned) in chunks: forward, loss, and with ``grad`` the backward,
-    accumulating into a fresh :class:`_Part` and writing dL/d(group bias) rows into g_group."""
+def _run(
+    w: _Weights, s: Tensor, actions: Tensor, chunk: int, grad: bool, g_group: Tensor | None
+) -> _Sums:
+    """All rows in chunks of ``chunk`` (a multiple of H): forward, loss, and with ``grad`` the
+    backward, accumulating into a fresh :class:`_Sums` and writing dL/d(group bias) into
+    g_group."""
     act_ = _act_inplace(w.act)
     horizon, a_dim = w.horizon, w.a_dim
     n_e, n_p = len(w.enc_w), len(w.pol_w)
     new = s.new_zeros
-    part = _Part(
+    part = _Sums(
         new(()),
         [torch.zeros_like(x) for x in w.enc_w] if grad else [],
         [torch.zeros_like(x) for x in w.enc_b] if grad else [],
@@ -100,14 +100,15 @@ def _run_part(
     )
     # One set of chunk-sized buffers, reused by every chunk (see nets._act_inplace: fresh
     # allocations are cache-cold). enc_out[i] / pol_out[i]: output of Linear i.
-    rows_max = min(chunk, r1 - r0)
+    m_rows = s.shape[0]
+    rows_max = min(chunk, m_rows)
     enc_out = [s.new_empty(rows_max, x.shape[1]) for x in w.enc_w]
     pol_out = [s.new_empty(rows_max, x.shape[1]) for x in w.pol_w]
     width = max(x.shape[1] for x in (*w.enc_w, *w.pol_w))
     scratch = s.new_empty(rows_max * width)
     nxt = _PingPong(s.new_empty(rows_max * width), s.new_empty(rows_max * width)).next
-    for start in range(r0, r1, chunk):
-        stop = min(start + chunk, r1)
+    for start in range(0, m_rows, chunk):
+        stop = min(start + chunk, m_rows)
         rows, g0, g1 = stop - start, start // horizon, stop // horizon
         # --- forward: E^L then pi^L; keep every Linear's input (the chunk stays in cache)
         enc_in = [s[start:stop]]
@@ -187,7 +188,7 @@ class _FusedBC(torch.autograd.Function):
             w.last_m_t = pol_w[-1][:, :a_dim].T.contiguous()
         g_group = torch.empty_like(w.group_bias) if grad else None  # dL/d(group bias) [G, u]
         chunk = max(horizon, chunk - chunk % horizon)
-        first = _run_part(w, s, actions, 0, m_rows, chunk, grad, g_group)
+        first = _run(w, s, actions, chunk, grad, g_group)
         loss = first.loss / (m_rows * a_dim)
         if grad:
             assert g_group is not None

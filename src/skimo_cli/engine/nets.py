@@ -123,7 +123,7 @@ LEAN_ELEMS = 1 << 16  # at most this many elements in the widest activation: the
 
 
 def _chunk_rows(x: Tensor, widths: list[int]) -> int:
-    """Rows per chunk so that one chunk's widest activation is ~512 KiB (a few stay in L2)."""
+    """Rows per chunk: ~512 KiB of the widest activation per torch thread (a few stay in L2)."""
     if x.device.type != "cpu":
         return max(1, x.shape[0])
     return max(256, CHUNK_ELEMS * torch.get_num_threads() // max(widths))
@@ -169,9 +169,10 @@ class _FusedMLP(torch.autograd.Function):
         need_grad = any(ctx.needs_input_grad)
         ctx.act, ctx.chunk, ctx.n, ctx.group = act, chunk, n, group
         ctx.bias0_shape = biases[0].shape
-        if m <= chunk and m * max(w.shape[1] for w in weights) <= LEAN_ELEMS:
-            # small M: whole tensors, no splitting or staging buffers (their set-up costs more
-            # than the cache-cold allocations it avoids at this size)
+        # small M: whole tensors, no splitting or staging buffers (their set-up costs more than
+        # the cache-cold allocations they avoid at this size)
+        ctx.lean = m <= chunk and m * max(w.shape[1] for w in weights) <= LEAN_ELEMS
+        if ctx.lean:
             h, hidden = x, []
             for i in range(n):
                 y = torch.mm(h, weights[i])
@@ -226,8 +227,7 @@ class _FusedMLP(torch.autograd.Function):
         saved = ctx.saved_tensors
         x, hidden, weights = saved[0], saved[1:n], saved[n:]
         w_t = [w.T for w in weights]
-        if x.shape[0] <= chunk and x.shape[0] * max(w.shape[1] for w in weights) <= LEAN_ELEMS:
-            # the small-M path of forward: plain matmuls on whole tensors
+        if ctx.lean:  # the small-M path of forward: plain matmuls on whole tensors
             ins = (x, *hidden)
             g = grad_out.contiguous()
             grads_w: list[Tensor | None] = [None] * (2 * n)
