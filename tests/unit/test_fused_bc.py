@@ -47,6 +47,35 @@ def test_value_and_every_gradient_match_plain_autograd(act, chunk, monkeypatch) 
     assert torch.count_nonzero(g_fused[last][:, a_dim:]) == 0
 
 
+@pytest.mark.parametrize("horizon", [1, 4, 10])
+def test_given_first_embeddings_match_plain_autograd(horizon, monkeypatch) -> None:
+    """With e0 = E^L(s_tH) from the caller's graph, the gradients (E^L's through both e0 and
+    the fused pass) equal plain autograd's; H = 1 leaves the fused pass no E^L rows at all."""
+    monkeypatch.setattr(fb, "CHUNK_ROWS", 3 * horizon)
+    g = gen(6)
+    groups, obs_dim, d_h, z_dim, a_dim = 14, 5, 16, 4, 3
+    f64 = torch.float64  # float64: the two summation orders agree to ~1e-15
+    enc = MLP(obs_dim, d_h, 24, 4, "elu", generator=g).double()
+    pol = MLP(d_h + z_dim, 2 * a_dim, 24, 3, "elu", generator=g).double()
+    s = torch.randn(groups * horizon, obs_dim, generator=g, dtype=f64)
+    acts = torch.rand(groups * horizon, a_dim, generator=g, dtype=f64) * 2 - 1
+    z = (torch.rand(groups, z_dim, generator=g, dtype=f64) * 2 - 1).requires_grad_()
+    params = [*enc.parameters(), *pol.parameters(), z]
+    other = torch.randn(groups, d_h, generator=g, dtype=f64)  # e0's other consumer (q)
+
+    e0 = enc(s[::horizon])
+    fused = fb.fused_bc(enc, pol, 2.0, s, z, acts, e0=e0)
+    g_fused = torch.autograd.grad(3.0 * fused + (e0 * other).sum(), params)
+    ref = plain_bc(enc, pol, 2.0, s, z, acts, horizon)
+    g_ref = torch.autograd.grad(3.0 * ref + (enc._plain(s[::horizon]) * other).sum(), params)
+
+    torch.testing.assert_close(fused, ref, rtol=1e-12, atol=1e-14)
+    for a, b in zip(g_fused, g_ref, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="e0 must be"):
+        fb.fused_bc(enc, pol, 2.0, s, z, acts, e0=e0[1:])
+
+
 def test_no_grad_forward_and_bad_inputs() -> None:
     g = gen(2)
     enc, pol = MLP(4, 8, 8, 2, "elu", generator=g), MLP(10, 4, 8, 2, "elu", generator=g)

@@ -81,11 +81,14 @@ class _Sums:
 
 
 def _run(
-    w: _Weights, s: Tensor, actions: Tensor, chunk: int, grad: bool, g_group: Tensor | None
-) -> _Sums:
+    w: _Weights, s: Tensor, actions: Tensor, chunk: int, grad: bool, g_group: Tensor | None,
+    e0: Tensor | None, g_e0: Tensor | None,
+) -> _Sums:  # fmt: skip
     """All rows in chunks of ``chunk`` (a multiple of H): forward, loss, and with ``grad`` the
     backward, accumulating into a fresh :class:`_Sums` and writing dL/d(group bias) into
-    g_group."""
+    g_group. With ``e0`` [G, d_h], ``s`` holds only the other H - 1 steps of every skill
+    ([G * (H - 1), o]): E^L runs on those, each skill's first embedding is e0's row, and
+    dL/d(e0) goes into g_e0 instead of through E^L."""
     act_ = _act_inplace(w.act)
     horizon, a_dim = w.horizon, w.a_dim
     n_e, n_p = len(w.enc_w), len(w.pol_w)
@@ -100,9 +103,11 @@ def _run(
     )
     # One set of chunk-sized buffers, reused by every chunk (see nets._act_inplace: fresh
     # allocations are cache-cold). enc_out[i] / pol_out[i]: output of Linear i.
-    m_rows = s.shape[0]
+    m_rows = actions.shape[0]
+    rest = horizon - 1 if e0 is not None else horizon  # E^L rows per skill in this pass
     rows_max = min(chunk, m_rows)
     enc_out = [s.new_empty(rows_max, x.shape[1]) for x in w.enc_w]
+    e_buf = s.new_empty(rows_max, w.pol_w[0].shape[0]) if e0 is not None else None
     pol_out = [s.new_empty(rows_max, x.shape[1]) for x in w.pol_w]
     width = max(x.shape[1] for x in (*w.enc_w, *w.pol_w))
     scratch = s.new_empty(rows_max * width)
@@ -110,14 +115,24 @@ def _run(
     for start in range(0, m_rows, chunk):
         stop = min(start + chunk, m_rows)
         rows, g0, g1 = stop - start, start // horizon, stop // horizon
+        ng, e_rows = g1 - g0, (g1 - g0) * rest
         # --- forward: E^L then pi^L; keep every Linear's input (the chunk stays in cache)
-        enc_in = [s[start:stop]]
-        for i in range(n_e):
-            h = torch.mm(enc_in[i], w.enc_w[i], out=enc_out[i][:rows]).add_(w.enc_b[i])
+        enc_in = [s[g0 * rest : g1 * rest]]
+        for i in range(n_e if e_rows else 0):
+            h = torch.mm(enc_in[i], w.enc_w[i], out=enc_out[i][:e_rows]).add_(w.enc_b[i])
             if i < n_e - 1:
-                act_(h, scratch[: rows * h.shape[1]].view(rows, -1))
+                act_(h, scratch[: e_rows * h.shape[1]].view(e_rows, -1))
             enc_in.append(h)
-        pol_in = [enc_in.pop()]  # e = E^L(s), no output activation
+        if e0 is None:
+            pol_in = [enc_in.pop()]  # e = E^L(s), no output activation
+        else:  # [e0 of the skill; E^L of its other H - 1 steps]
+            assert e_buf is not None
+            e = e_buf[:rows]
+            ev = e.view(ng, horizon, -1)
+            ev[:, 0] = e0[g0:g1]
+            if e_rows:
+                ev[:, 1:] = enc_in.pop().view(ng, rest, -1)
+            pol_in = [e]
         y = torch.mm(pol_in[0], w.pol_w[0], out=pol_out[0][:rows])
         y.view(g1 - g0, horizon, -1).add_(w.group_bias[g0:g1, None, :])
         for i in range(1, n_p):
@@ -146,26 +161,36 @@ def _run(
                 part.pol_b[i - 1] += g.sum(0)
             g = torch.mm(g, w.pol_wt[i], out=nxt(rows, w.pol_wt[i].shape[1]))
         # g = dL/de for the chunk; E^L backward (no activation after its last layer)
-        for i in range(n_e - 1, -1, -1):
+        if e0 is not None:
+            assert g_e0 is not None
+            gv = g.view(ng, horizon, -1)
+            g_e0[g0:g1] = gv[:, 0]
+            if e_rows:
+                g_rest = nxt(e_rows, g.shape[1])
+                g_rest.view(ng, rest, -1).copy_(gv[:, 1:])
+                g = g_rest
+        for i in range(n_e - 1, -1, -1) if e_rows else ():
             if i < n_e - 1:
-                g = _mul_act_grad(w.act, g, enc_in[i + 1], nxt(rows, g.shape[1]))
+                g = _mul_act_grad(w.act, g, enc_in[i + 1], nxt(e_rows, g.shape[1]))
             part.enc_w[i].addmm_(enc_in[i].T, g)
             part.enc_b[i] += g.sum(0)
             if i > 0:
-                g = torch.mm(g, w.enc_wt[i], out=nxt(rows, w.enc_wt[i].shape[1]))
+                g = torch.mm(g, w.enc_wt[i], out=nxt(e_rows, w.enc_wt[i].shape[1]))
     return part
 
 
 class _FusedBC(torch.autograd.Function):
-    """forward(s [M, o], z [G, Z], a [M, A], meta, *E^L params, *pi^L params) -> L_BC (scalar).
+    """forward(s, e0, z [G, Z], a [M, A], meta, *E^L params, *pi^L params) -> L_BC (scalar).
 
-    meta = (act, chunk, mean_bound, n_enc). Row r belongs to skill r // (M / G). Parameters
-    are (W_1, b_1, ..., W_n, b_n) of E^L then of pi^L, weights ``[in, out]``; pi^L's first
-    weight has d_h + Z input rows (e part first, as ``LowLevelPolicy`` concatenates [e; z]).
+    s: [M, o] states, or with e0 [G, d_h] (the skills' first embeddings, computed by the
+    caller) [G * (H - 1), o], the other steps of every skill (see :func:`_run`). meta = (act,
+    chunk, mean_bound, n_enc). Row r of the M belongs to skill r // (M / G). Parameters are
+    (W_1, b_1, ..., W_n, b_n) of E^L then of pi^L, weights ``[in, out]``; pi^L's first weight
+    has d_h + Z input rows (e part first, as ``LowLevelPolicy`` concatenates [e; z]).
     """
 
     @staticmethod
-    def forward(ctx, s, z, actions, meta, *params):  # type: ignore[override]
+    def forward(ctx, s, e0, z, actions, meta, *params):  # type: ignore[override]
         act, chunk, bound, n_enc = meta
         enc_w, enc_b = list(params[0 : 2 * n_enc : 2]), list(params[1 : 2 * n_enc : 2])
         pol_w, pol_b = list(params[2 * n_enc :: 2]), list(params[2 * n_enc + 1 :: 2])
@@ -187,8 +212,9 @@ class _FusedBC(torch.autograd.Function):
             # MKL was ~10x slower on the strided [:, :A] views of [u, 2A] than on a copy
             w.last_m_t = pol_w[-1][:, :a_dim].T.contiguous()
         g_group = torch.empty_like(w.group_bias) if grad else None  # dL/d(group bias) [G, u]
+        g_e0 = torch.empty_like(e0) if grad and e0 is not None else None
         chunk = max(horizon, chunk - chunk % horizon)
-        first = _run(w, s, actions, chunk, grad, g_group)
+        first = _run(w, s, actions, chunk, grad, g_group, e0, g_e0)
         loss = first.loss / (m_rows * a_dim)
         if grad:
             assert g_group is not None
@@ -205,16 +231,18 @@ class _FusedBC(torch.autograd.Function):
                 grads += [gw, gb]
             ctx.grads = grads
             ctx.g_z = g_group @ w0z.T
+            ctx.g_e0 = g_e0
         return loss
 
     @staticmethod
     def backward(ctx, grad_loss):  # type: ignore[override]
-        gz = ctx.g_z * grad_loss if ctx.needs_input_grad[1] else None
+        need = ctx.needs_input_grad
+        ge0 = ctx.g_e0 * grad_loss if need[1] else None
+        gz = ctx.g_z * grad_loss if need[2] else None
         param_grads = [
-            (g * grad_loss) if need else None
-            for g, need in zip(ctx.grads, ctx.needs_input_grad[4:], strict=True)
+            (g * grad_loss) if n else None for g, n in zip(ctx.grads, need[5:], strict=True)
         ]
-        return (None, gz, None, None, *param_grads)
+        return (None, ge0, gz, None, None, *param_grads)
 
 
 def fused_bc(
@@ -224,20 +252,31 @@ def fused_bc(
     s: Tensor,
     z: Tensor,
     actions: Tensor,
+    e0: Tensor | None = None,
 ) -> Tensor:
     """L_BC = mean (tanh(mean_bound * tanh(m / mean_bound)) - a)^2 over all rows and dims.
 
     s [M, obs_dim] (preprocessed states of the primitive steps), z [G, Z] (skill of each group
     of M / G consecutive rows), actions [M, A]; ``encoder`` is E^L's MLP, ``policy`` pi^L's MLP
     over [e; z]. Gradients reach both MLPs' parameters and z (not s or actions).
+
+    ``e0`` [G, d_h]: E^L of every skill's first state, already computed by the caller (the
+    skill encoder reads it): it is used instead of running E^L on those rows again, and
+    L_BC's gradient with respect to them flows back through ``e0`` (into the caller's E^L
+    graph, where it joins the skill encoder's), so E^L's forward and backward over those
+    rows are done once, not twice.
     """
     if encoder.activation != policy.activation or encoder.activation == "silu":
         raise ValueError("fused_bc needs one activation among elu, relu, tanh for both MLPs")
     if len(policy.layers) < 2:
         raise ValueError("fused_bc needs pi^L with at least 2 Linear layers")
-    m_rows = s.shape[0]
-    if m_rows % z.shape[0]:
-        raise ValueError(f"{m_rows} rows do not split into {z.shape[0]} equal skill groups")
+    m_rows, groups = s.shape[0], z.shape[0]
+    if m_rows % groups:
+        raise ValueError(f"{m_rows} rows do not split into {groups} equal skill groups")
+    if e0 is not None:
+        if e0.shape != (groups, encoder.out_dim):
+            raise ValueError(f"e0 must be [{groups}, {encoder.out_dim}] (got {tuple(e0.shape)})")
+        s = s.reshape(groups, m_rows // groups, -1)[:, 1:].reshape(-1, s.shape[-1])
     params = [
         p for mlp in (encoder, policy) for layer in mlp.layers for p in (layer.weight, layer.bias)
     ]
@@ -245,4 +284,4 @@ def fused_bc(
     # against 51 % for 1,024); elsewhere one chunk.
     chunk = CHUNK_ROWS * torch.get_num_threads() if s.device.type == "cpu" else m_rows
     meta = (encoder.activation, chunk, float(mean_bound), len(encoder.layers))
-    return _FusedBC.apply(s.contiguous(), z, actions.contiguous(), meta, *params)
+    return _FusedBC.apply(s.contiguous(), e0, z, actions.contiguous(), meta, *params)

@@ -195,6 +195,7 @@ def pretrain_loss(
             s[:, : n * big_h].reshape(b * n * big_h, -1),
             z.reshape(b * n, -1),
             acts.reshape(b * n * big_h, a_dim),
+            e0=e.reshape(b * n, -1),  # E^L(s_tH) from above: not recomputed, grads join there
         )
     else:
         a_hat = model.ll_policy.forward_skills(e, z).mode  # [B, N, H, A]
