@@ -16,9 +16,10 @@ gradients and dL/dz; the autograd backward then just scales them by the incoming
 
 The values equal the two-MLP computation up to float summation order (tested against plain
 autograd, gradients of every parameter and of z). What it needs: the skill encoder must not
-read E^L's output of the steps (the Maze MLP encoder reads only e_{tH}, computed separately
-with ordinary autograd, so E^L's gradient is the sum of both paths); activations elu, relu or
-tanh (the derivative is recovered from the output). ``pretrain_loss`` decides when to use it.
+read E^L's output of the other steps (the Maze MLP encoder reads only e_{tH}; ``pretrain_loss``
+computes those with ordinary autograd and passes them in as ``e0``, so E^L's gradient is the
+sum of both paths); activations elu, relu or tanh (the derivative is recovered from the
+output). ``pretrain_loss`` decides when to use it.
 
 With T torch threads a chunk has T * CHUNK_ROWS rows (each op splits it across the threads).
 Running T row ranges in T Python threads with one intra-op thread each was tried: no faster on

@@ -142,8 +142,9 @@ def pretrain_loss(
     acts = actions.reshape(b, n, big_h, actions.shape[-1])  # [B, N, H, A]
 
     # §2.2.1: e_k = E^L(s_k), k < NH (s_NH is never an LL input). With the MLP skill encoder,
-    # which reads only e_{tH}, E^L runs here on the N skill-start states and L_BC below runs
-    # E^L and pi^L over all B*NH steps in one fused, chunked pass (fused_bc.py; same values).
+    # which reads only e_{tH}, E^L runs here on the N skill-start states only; L_BC below runs
+    # E^L on the other steps and pi^L on all B*NH in one fused, chunked pass that reuses these
+    # e_{tH} and returns their gradient here (fused_bc.py; same values as the plain graph).
     fuse_bc = (
         isinstance(model.skill_encoder, SkillEncoderMLP)
         and model.ll_encoder.mlp.activation == model.ll_policy.mlp.activation != "silu"
