@@ -280,8 +280,12 @@ def test_train_seeds_ends_with_a_report(swept, tmp_path):
 
 
 @pytest.mark.slow
-def test_local_and_ray_executors_write_identical_runs(data, tmp_path):
+def test_local_and_ray_executors_write_identical_runs(data, tmp_path, monkeypatch):
     pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'skimo[ray]')")
+    # Without --address the executor starts its own instance: an address left in the
+    # environment (or a stale /tmp/ray/ray_current_cluster, which once failed this test) is
+    # not where it goes. 192.0.2.1 is TEST-NET-1, reachable nowhere.
+    monkeypatch.setenv("RAY_ADDRESS", "192.0.2.1:1")
     outs = {}
     for executor in ("local", "ray"):
         outs[executor] = tmp_path / executor

@@ -396,9 +396,11 @@ class _RayBackend:
             try:
                 if address:
                     ray.init(address=address, log_to_driver=False, logging_level=logging.ERROR)
-                else:
-                    ray.init(num_cpus=os.cpu_count() or 1, include_dashboard=False,
-                             log_to_driver=False, logging_level=logging.ERROR)  # fmt: skip
+                else:  # "local": a new instance, never a cluster found in RAY_ADDRESS or
+                    # /tmp/ray/ray_current_cluster (a stale file there made ray.init fail)
+                    ray.init(address="local", num_cpus=os.cpu_count() or 1,
+                             include_dashboard=False, log_to_driver=False,
+                             logging_level=logging.ERROR)  # fmt: skip
             except Exception as e:  # noqa: BLE001 - Ray raises many kinds; all mean "no Ray here"
                 where = f"the Ray cluster at {address}" if address else "a local Ray instance"
                 raise EnvironmentSetupError(f"cannot start or reach {where}: {e}") from None
