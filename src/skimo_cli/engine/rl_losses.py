@@ -404,20 +404,8 @@ def actor_loss(
         raise ValueError(f"unknown actor_objective {cfg.actor_objective!r}")
     q = functional_call(critic, critic_params, (torch.cat([states, actions], dim=-1),))
     q_t = q.amin(0).mean(-1)  # [N]: mean_B min_i Q_i(h^_t, a_t)
-    q_loss = (-(rho_t * q_t).sum()).clamp(-LOSS_CLAMP, LOSS_CLAMP)
-
     kl_t = _kl_to_prior(nets, pi, latents.h_prior[:, :n], generator).mean(0)  # [N]
-    kl_loss = (alpha_c * (rho_t * kl_t).sum()).clamp(-LOSS_CLAMP, LOSS_CLAMP)
-    loss = scale_grad(q_loss, 1.0 / n) + scale_grad(kl_loss, 1.0 / n)
-    metrics = {
-        "actor/loss": q_loss + kl_loss,
-        "actor/q_loss": q_loss,
-        "actor/kl_loss": kl_loss,
-        "actor/q": q_t.mean(),
-        "actor/kl": kl_t.mean(),
-        "actor/std": pi.scale.mean(),
-    }
-    return loss, {k: v.detach() for k, v in metrics.items()}
+    return _actor_objective(q_t, kl_t, rho_t, alpha_c, pi)
 
 
 def _sac_actor_loss(
@@ -451,10 +439,19 @@ def _sac_actor_loss(
     critic = model.world.critic
     q = functional_call(critic, _detached_params(critic), (torch.cat([s, actions], dim=-1),))
     q_t = q.amin(0).mean(0)  # [N]: mean_B min_i Q_i(s_t, a_t)
-    q_loss = (-(rho_t * q_t).sum()).clamp(-LOSS_CLAMP, LOSS_CLAMP)
-
     kl_t = _kl_to_prior(nets, pi, h_prior, generator).mean(0)  # [N]
-    kl_loss = (alpha_c * (rho_t * kl_t).sum()).clamp(-LOSS_CLAMP, LOSS_CLAMP)
+    return _actor_objective(q_t, kl_t, rho_t, alpha_c, pi)
+
+
+def _actor_objective(
+    q_t: Tensor, kl_t: Tensor, rho_t: Tensor, alpha: float | Tensor, pi: TanhNormal
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """Eq. 7 from the per-step means q_t = mean_B min_i Q_i and kl_t = mean_B KL_t ([N] each):
+    L_Q = clip(-sum_t rho^t q_t), L_KL = clip(alpha sum_t rho^t kl_t), both at +-1e5, the loss
+    L_Q + L_KL with its gradient x 1/N; returns (loss, detached metrics)."""
+    n = q_t.shape[0]
+    q_loss = (-(rho_t * q_t).sum()).clamp(-LOSS_CLAMP, LOSS_CLAMP)
+    kl_loss = (alpha * (rho_t * kl_t).sum()).clamp(-LOSS_CLAMP, LOSS_CLAMP)
     loss = scale_grad(q_loss, 1.0 / n) + scale_grad(kl_loss, 1.0 / n)
     metrics = {
         "actor/loss": q_loss + kl_loss,
