@@ -77,6 +77,8 @@ def machine_info(threads: int | list[int]) -> dict:
     """The host and torch build; ``threads``: the torch thread count(s) the benchmark used."""
     import torch
 
+    from skimo_cli.engine import native
+
     return {
         "cpu": cpu_model(),
         "logical_cpus": os.cpu_count(),
@@ -86,6 +88,7 @@ def machine_info(threads: int | list[int]) -> dict:
         "platform": platform.platform(),
         "mkl": torch.backends.mkl.is_available(),
         "mkldnn": torch.backends.mkldnn.is_available(),
+        "native_kernels": native.status(),  # engine/native.py: on, or off and why
     }
 
 

@@ -9,6 +9,7 @@ import math
 import pytest
 import torch
 
+from skimo_cli.engine import native
 from skimo_cli.engine import planner as P
 from skimo_cli.engine.distributions import TanhNormal
 from skimo_cli.engine.world_model import build_model
@@ -291,8 +292,15 @@ def test_planner_is_pure_no_parameter_change_no_backward(debug_model, monkeypatc
 # -- the fused evaluator equals the plain one --------------------------------------------------
 
 
+@pytest.mark.parametrize("use_native", [True, False])
 @pytest.mark.parametrize(("name", "overlays"), [("maze", ["debug"]), ("kitchen", ["debug"])])
-def test_fused_evaluator_matches_plain(name, overlays):
+def test_fused_evaluator_matches_plain(name, overlays, use_native, monkeypatch):
+    # with the native ELU / LayerNorm-tanh kernels (engine/native.py) and with PyTorch's ops
+    if use_native and native.library() is None:
+        pytest.skip(f"native kernels unavailable: {native.status()}")
+    if not use_native:
+        monkeypatch.setattr(native, "_lib", None)
+        monkeypatch.setattr(native, "_status", "off (this test)")
     preset = load_preset(name, overlays)
     model = build_model(preset)
     g = gen(2)

@@ -28,6 +28,8 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
+from skimo_cli.engine import native
+
 ACTIVATIONS = ("elu", "relu", "silu", "tanh")
 
 # ------------------------------------------------------------------------------------------------
@@ -69,9 +71,12 @@ def _zero(like: Tensor) -> Tensor:
 
 
 def _elu_(x: Tensor, buf: Tensor | None = None) -> Tensor:
-    """ELU in place as clamp(x, 0, e^x - 1) (3 passes): for x > 0, e^x - 1 >= x (e^x may be
-    inf); for x <= 0, e^x - 1 <= 0 = min and clamp returns max. ``buf``: scratch of x's shape
-    (allocated when None)."""
+    """ELU in place: one pass of the native kernel (engine/native.py) when it applies, else
+    clamp(x, 0, e^x - 1) (3 passes): for x > 0, e^x - 1 >= x (e^x may be inf); for x <= 0,
+    e^x - 1 <= 0 = min and clamp returns max. ``buf``: scratch of x's shape (allocated when
+    None)."""
+    if native.try_elu_out(x, x):
+        return x
     t = torch.exp(x, out=buf).sub_(1.0)
     return torch.clamp(x, min=_zero(x), max=t, out=x)
 
@@ -100,14 +105,19 @@ class _ELU(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x: Tensor) -> Tensor:  # type: ignore[override]
-        out = torch.exp(x).sub_(1.0)  # clamp(x, 0, e^x - 1) = ELU(x), see _elu_
-        torch.clamp(x, min=_zero(x), max=out, out=out)
+        out = torch.empty_like(x)
+        if not native.try_elu_out(x, out):
+            torch.exp(x, out=out).sub_(1.0)  # clamp(x, 0, e^x - 1) = ELU(x), see _elu_
+            torch.clamp(x, min=_zero(x), max=out, out=out)
         ctx.save_for_backward(out)
         return out
 
     @staticmethod
     def backward(ctx, grad: Tensor) -> Tensor:  # type: ignore[override]
         (out,) = ctx.saved_tensors
+        dst = torch.empty_like(out)
+        if native.try_elu_grad(grad, out, dst):
+            return dst
         return torch.addcmul(grad, grad, torch.clamp_max(out, 0.0))
 
 
@@ -139,7 +149,10 @@ def _mul_act_grad(name: str, g: Tensor, out: Tensor, buf: Tensor | None = None) 
     The result goes into ``buf`` (g's shape, not g itself) when given, else a new tensor.
     """
     if name == "elu":  # out > 0: 1;  out <= 0: exp(pre) = out + 1  ->  g * (1 + min(out, 0))
-        t = torch.clamp_max(out, 0.0, out=buf)
+        dst = torch.empty_like(g) if buf is None else buf
+        if native.try_elu_grad(g, out, dst):
+            return dst
+        t = torch.clamp_max(out, 0.0, out=dst)
         return torch.addcmul(g, g, t, out=t)
     if name == "tanh":  # 1 - out^2
         t = torch.square(out, out=buf)

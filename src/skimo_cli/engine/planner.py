@@ -68,6 +68,7 @@ from typing import NamedTuple, Protocol, cast
 import torch
 from torch import Tensor
 
+from skimo_cli.engine import native
 from skimo_cli.engine.distributions import TanhNormal, standard_normal
 from skimo_cli.engine.nets import MLP, Critic, EnsembleLinear, Linear
 from skimo_cli.engine.skills import SkillPrior
@@ -454,12 +455,10 @@ def _fusable(heads: SkiMoHeads) -> bool:
     )
 
 
-def _act_(name: str, x: Tensor, tmp: Tensor, consts: tuple[Tensor, Tensor]) -> None:
-    """In-place activation of x (any strides); tmp: scratch of x's shape; consts: 0-dim
-    (0, 1) tensors (a Python scalar operand costs an extra conversion op per call)."""
-    if name == "elu":  # clamp(x, 0, e^x - 1) = ELU(x): e^x - 1 >= x, and <= 0 iff x <= 0
-        torch.exp(x, out=tmp).sub_(consts[1])
-        torch.clamp(x, min=consts[0], max=tmp, out=x)
+def _act_(name: str, x: Tensor, tmp: Tensor) -> None:
+    """In-place activation of x (any strides); tmp: scratch of x's shape."""
+    if name == "elu":  # one native pass (engine/native.py), else clamp(x, 0, e^x - 1)
+        native.elu_(x, tmp)
     elif name == "relu":
         x.relu_()
     else:
@@ -592,7 +591,17 @@ class _FusedEvaluator:
             cri.ln_bias.transpose(1, 2).expand(2, uq, c).contiguous(),  # [2, uq, C]
             h0.new_full((), uq * LN_EPS),
         )
-        self.k01 = (h0.new_zeros(()), h0.new_ones(()))  # 0-dim operands: no scalar wrapping
+        # The same for the native kernel (native.ln_tanh_): [u] / [2, uq] weight and bias.
+        self.ln_r_nat = (
+            (rew.ln_weight[0, 0] * math.sqrt(u)).contiguous(),
+            rew.ln_bias[0, 0].contiguous(),
+            u * LN_EPS,
+        )
+        self.ln_q_nat = (
+            (cri.ln_weight[:, 0] * math.sqrt(uq)).contiguous(),
+            cri.ln_bias[:, 0].contiguous(),
+            uq * LN_EPS,
+        )
 
         # -- buffers -----------------------------------------------------------------------------
         new = h0.new_empty
@@ -630,11 +639,20 @@ class _FusedEvaluator:
 
     @staticmethod
     def _layer_norm_tanh(
-        y: Tensor, w: Tensor, b: Tensor, eps: Tensor, out: Tensor, scratch: Tensor
+        y: Tensor,
+        w: Tensor,
+        b: Tensor,
+        eps: Tensor,
+        out: Tensor,
+        scratch: Tensor,
+        nat: tuple[Tensor, Tensor, float],
     ) -> None:
         """out = tanh(LN(y) * w + b) over dim -2 of y [..., u, M], y already centred (its
         layer has centred weights): LN(y) w = y (w sqrt(u)) / sqrt(sum y^2 + u eps); w holds
-        w sqrt(u) [..., u, 1], eps = u * LN_EPS, b [..., u, M]; out may be y."""
+        w sqrt(u) [..., u, 1], eps = u * LN_EPS, b [..., u, M]; out may be y. ``nat``: the
+        same as (w [..., u], b [..., u], eps) for the one-kernel native path."""
+        if native.try_ln_tanh(y, *nat, out):
+            return
         torch.mul(y, y, out=scratch)
         r = scratch.sum(-2, keepdim=True).add_(eps).rsqrt_()  # [..., 1, M]
         torch.matmul(w, r, out=scratch)  # w r^T
@@ -642,13 +660,13 @@ class _FusedEvaluator:
 
     def _pi_sample(self, x: Tensor, bufs: list[Tensor], out: Tensor, gen: torch.Generator) -> None:
         """out [Z, M] = a ~ pi(.|h) by rsample, for x = [h; 1] [d_h+1, M] (noise [M, Z])."""
-        act, k01 = self.p_act, self.k01
+        act = self.p_act
         cur, nxt = bufs
         torch.mm(self.w_pi[0], x, out=cur[:-1])
-        _act_(act, cur[:-1], nxt[:-1], k01)
+        _act_(act, cur[:-1], nxt[:-1])
         for w in self.w_pi[1:-1]:
             torch.mm(w, cur, out=nxt[:-1])
-            _act_(act, nxt[:-1], cur[:-1], k01)
+            _act_(act, nxt[:-1], cur[:-1])
             cur, nxt = nxt, cur
         dist = self.head(torch.mm(self.w_pi[-1], cur).T)  # TanhNormal [M, Z]
         eps = standard_normal(tuple(dist.loc.shape), gen, x)
@@ -656,13 +674,13 @@ class _FusedEvaluator:
 
     def _mlp_chain(self, x: Tensor, w1: Tensor, hid: list[Tensor], bufs: list[Tensor]) -> Tensor:
         """D's first and hidden layers on x [d_h+1+Z, M] -> their activations [u+1, M] (+ ones)."""
-        act, k01 = self.act, self.k01
+        act = self.act
         cur, nxt = bufs
         torch.mm(w1, x, out=cur[:-1])
-        _act_(act, cur[:-1], nxt[:-1], k01)
+        _act_(act, cur[:-1], nxt[:-1])
         for w in hid:
             torch.mm(w, cur, out=nxt[:-1])
-            _act_(act, nxt[:-1], cur[:-1], k01)
+            _act_(act, nxt[:-1], cur[:-1])
             cur, nxt = nxt, cur
         return cur
 
@@ -690,11 +708,13 @@ class _FusedEvaluator:
         tmp = xr.new_empty(u, n * p)
         ln_b = self.ln_r[1][:, :1].expand(u, n * p)
         torch.mm(self.w1[u + 1 :], x_all, out=st.r_act)
-        self._layer_norm_tanh(st.r_act, self.ln_r[0], ln_b, self.ln_r[2], st.r_act, tmp)
+        self._layer_norm_tanh(
+            st.r_act, self.ln_r[0], ln_b, self.ln_r[2], st.r_act, tmp, self.ln_r_nat
+        )
         cur, nxt = st.r, _with_ones(xr, u + 1, n * p)
         for w in self.w_hid:
             torch.mm(w[1], cur, out=nxt[:-1])
-            _act_(self.act, nxt[:-1], cur[:-1], self.k01)
+            _act_(self.act, nxt[:-1], cur[:-1])
             cur, nxt = nxt, cur
         r = torch.mm(self.w_last_r, cur).view(n, p)
         torch.mv(r.T, self.disc, out=self.ret_pi)
@@ -702,7 +722,7 @@ class _FusedEvaluator:
 
     def _steps(self, actions: Tensor) -> None:
         """The S samples through n steps: r_j -> rw[j], h_n -> t[:d_h, :S]."""
-        act, k01, tmp, s = self.act, self.k01, self.tmp, self.s
+        act, tmp, s = self.act, self.tmp, self.s
         nxt, cur = self.st
         self.x0[1:] = actions[0, :, :s]
         d_prev = cur.d  # D's last hidden activations (+ ones) of the previous step
@@ -713,11 +733,11 @@ class _FusedEvaluator:
                 torch.mm(self.w1z, actions[j, :, :s], out=nxt.layer1)
                 nxt.layer1.addmm_(self.w_comp, d_prev)
             cur, nxt = nxt, cur
-            _act_(act, cur.d_act, tmp, k01)  # D: ELU
-            self._layer_norm_tanh(cur.r_act, *self.ln_r, out=cur.r_act, scratch=tmp)  # R
+            _act_(act, cur.d_act, tmp)  # D: ELU
+            self._layer_norm_tanh(cur.r_act, *self.ln_r, cur.r_act, tmp, self.ln_r_nat)  # R
             for w in self.w_hid:  # D's and R's hidden layers, one bmm each
                 torch.bmm(w, cur.full, out=nxt.act)
-                _act_(act, nxt.act, cur.act, k01)
+                _act_(act, nxt.act, cur.act)
                 cur, nxt = nxt, cur
             torch.mm(self.w_last_r, cur.r, out=self.rw[j : j + 1])  # r_j
             d_prev = cur.d
@@ -729,17 +749,17 @@ class _FusedEvaluator:
         """``count`` more calls of D with skill z [Z, S] from D's last hidden activations
         d_act [u+1, S] (ones row last): layer 1 = W_comp_D [a; 1] + W_1z z (D's last layer
         composed in), ELU, D's hidden layers. Returns the new activations (one of ``self.dd``)."""
-        act, k01, tmp = self.act, self.k01, self.tmp
+        act, tmp = self.act, self.tmp
         buf_a, buf_b = self.dd
         for _ in range(count):
             out, other = (buf_a, buf_b) if d_act is not buf_a else (buf_b, buf_a)
             torch.mm(self.w1z_d, z, out=out[:-1])
             out[:-1].addmm_(self.w_comp_d, d_act)
-            _act_(act, out[:-1], tmp, k01)
+            _act_(act, out[:-1], tmp)
             cur, nxt = out, other  # d_act is consumed: `other` may be it
             for w in self.w_hid_d:
                 torch.mm(w, cur, out=nxt[:-1])
-                _act_(act, nxt[:-1], cur[:-1], k01)
+                _act_(act, nxt[:-1], cur[:-1])
                 cur, nxt = nxt, cur
             d_act = cur
         return d_act
@@ -751,10 +771,10 @@ class _FusedEvaluator:
         self._pi_sample(self.t, self.p_buf, ta[d_h + 1 :], generator)  # a_n
         torch.mm(self.w1q, ta, out=self.qy.view(-1, ta.shape[1]))
         cur, nxt = self.q_buf
-        self._layer_norm_tanh(self.qy, *self.ln_q, out=cur[:, :-1], scratch=nxt[:, :-1])
+        self._layer_norm_tanh(self.qy, *self.ln_q, cur[:, :-1], nxt[:, :-1], self.ln_q_nat)
         for w in self.w_hid_q[:-1]:
             torch.bmm(w, cur, out=nxt[:, :-1])
-            _act_(self.act, nxt[:, :-1], cur[:, :-1], self.k01)
+            _act_(self.act, nxt[:, :-1], cur[:, :-1])
             cur, nxt = nxt, cur
         q = torch.bmm(self.w_hid_q[-1], cur)  # [2, 1, C]
         return torch.minimum(q[0, 0], q[1, 0])

@@ -121,12 +121,20 @@ def create_run_dir(
             "hostname": socket.gethostname(),
             "platform": platform.platform(),
             "cpus": os.cpu_count(),
+            "native_kernels": _native_status(),
         },
         **(extra or {}),
     }
     atomic_write_text(run / CONFIG, yaml.safe_dump(config, sort_keys=False))
     atomic_write_json(run / MANIFEST, manifest)
     return run
+
+
+def _native_status() -> str:
+    """Whether this run's element-wise kernels are the native ones (engine/native.py)."""
+    from skimo_cli.engine import native  # torch: imported only when a run is created
+
+    return native.status()
 
 
 def read_manifest(run: Path) -> dict[str, Any]:

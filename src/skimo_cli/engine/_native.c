@@ -1,0 +1,222 @@
+/* Element-wise kernels of skimo's CPU hot paths (loaded by native.py through ctypes).
+ *
+ * Eager PyTorch computes ELU(x) as three passes over memory (exp, -1, clamp; F.elu's expm1
+ * path is slower still) and LayerNorm + tanh of a feature-major [u, M] activation as seven.
+ * These loops do each in one pass (LayerNorm: two, the second from L2), vectorised by the
+ * compiler. Every kernel works on float32 with the innermost dimension contiguous; the outer
+ * dimensions take element strides, so a view of a bigger buffer can be passed as is.
+ *
+ * expm1 below: Cody-Waite range reduction v = k ln2 + r, |r| <= ln2/2, e^r - 1 = r + r^2 P(r)
+ * with P of degree 4 (fitted here to a relative error of 3e-8 on that interval), and
+ * e^v - 1 = 2^k (e^r - 1) + (2^k - 1), which has no cancellation near 0; tests compare it with
+ * torch.expm1 over the whole float range.
+ */
+
+#include <stdint.h>
+#include <string.h>
+
+#define SKIMO_NATIVE_VERSION 1
+
+int skimo_native_version(void) { return SKIMO_NATIVE_VERSION; }
+
+#define LN2_HI 0.693145751953125f
+#define LN2_LO 1.428606765330187045e-06f
+#define P0 0.4999999403953552f
+#define P1 0.1666652113199234f
+#define P2 0.04166838899254799f
+#define P3 0.00836874544620514f
+#define P4 0.0013814539415761828f
+
+static inline float expm1_f(float v) {
+    v = v < -80.0f ? -80.0f : (v > 80.0f ? 80.0f : v);
+    /* round(v / ln2) by the 1.5 * 2^23 trick (vectorises, unlike roundf) */
+    float kf = v * 1.44269504088896341f + 12582912.0f;
+    float k = kf - 12582912.0f;
+    float r = v - k * LN2_HI;
+    r = r - k * LN2_LO;
+    float p = P4;
+    p = p * r + P3;
+    p = p * r + P2;
+    p = p * r + P1;
+    p = p * r + P0;
+    float q = p * r * r + r; /* e^r - 1 */
+    int32_t ki;
+    memcpy(&ki, &kf, 4);
+    ki -= 0x4B400000; /* k as an integer */
+    float s = 1.0f;
+    int32_t bits;
+    memcpy(&bits, &s, 4);
+    bits += ki * (1 << 23); /* 2^k */
+    memcpy(&s, &bits, 4);
+    return s * q + (s - 1.0f); /* 2^k (e^r - 1) + 2^k - 1: exact e^r - 1 when k = 0 */
+}
+
+/* tanh(t) = expm1(2t) / (expm1(2t) + 2), on |t| (|t| >= 20 gives 1 in float), sign restored */
+static inline float tanh_f(float t) {
+    float a = t < 0.0f ? -t : t;
+    a = a > 20.0f ? 20.0f : a;
+    float e = expm1_f(2.0f * a);
+    float y = e / (e + 2.0f);
+    return t < 0.0f ? -y : y;
+}
+
+#ifdef __AVX512F__
+#include <immintrin.h>
+/* The same two functions on 16 floats (AVX-512: vscalefps for 2^k, a reciprocal estimate
+ * refined by one Newton step instead of a division). */
+static inline __m512 expm1_512(__m512 v) {
+    const __m512 one = _mm512_set1_ps(1.0f);
+    /* constants first: min/max return their second operand when one is NaN (NaN stays) */
+    v = _mm512_max_ps(_mm512_set1_ps(-80.0f), _mm512_min_ps(_mm512_set1_ps(80.0f), v));
+    __m512 k = _mm512_roundscale_ps(_mm512_mul_ps(v, _mm512_set1_ps(1.44269504088896341f)),
+                                    _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    __m512 r = _mm512_fnmadd_ps(k, _mm512_set1_ps(LN2_HI), v);
+    r = _mm512_fnmadd_ps(k, _mm512_set1_ps(LN2_LO), r);
+    __m512 p = _mm512_set1_ps(P4);
+    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(P3));
+    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(P2));
+    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(P1));
+    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(P0));
+    __m512 q = _mm512_fmadd_ps(p, _mm512_mul_ps(r, r), r); /* e^r - 1 */
+    __m512 s = _mm512_scalef_ps(one, k);                    /* 2^k */
+    return _mm512_fmadd_ps(s, q, _mm512_sub_ps(s, one));    /* 2^k (e^r - 1) + 2^k - 1 */
+}
+
+static inline __m512 elu_512(__m512 x) {
+    __m512 e = expm1_512(_mm512_min_ps(x, _mm512_setzero_ps()));
+    /* x where !(x <= 0): x > 0, and NaN passes through */
+    return _mm512_mask_blend_ps(_mm512_cmp_ps_mask(x, _mm512_setzero_ps(), _CMP_NLE_UQ), e, x);
+}
+
+static inline __m512 tanh_512(__m512 t) {
+    const __m512 two = _mm512_set1_ps(2.0f);
+    __m512 a = _mm512_min_ps(_mm512_set1_ps(20.0f), _mm512_abs_ps(t));
+    __m512 e = expm1_512(_mm512_add_ps(a, a));
+    __m512 d = _mm512_add_ps(e, two);
+    __m512 inv = _mm512_rcp14_ps(d);
+    inv = _mm512_mul_ps(inv, _mm512_fnmadd_ps(d, inv, two)); /* Newton: inv (2 - d inv) */
+    __m512 y = _mm512_mul_ps(e, inv);
+    /* sign of t back onto y (y >= 0) */
+    return _mm512_castsi512_ps(_mm512_or_si512(
+        _mm512_castps_si512(y),
+        _mm512_and_si512(_mm512_castps_si512(t), _mm512_set1_epi32((int)0x80000000u))));
+}
+
+static inline __mmask16 tail_mask(long left) {
+    return left >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << left) - 1u);
+}
+#endif
+
+/* In place ELU (alpha = 1) of x[i0, i1, j], i0 < n0, i1 < n1, j < m (strides s0, s1, 1). */
+void skimo_elu(float *x, long n0, long s0, long n1, long s1, long m) {
+    for (long i0 = 0; i0 < n0; i0++) {
+        for (long i1 = 0; i1 < n1; i1++) {
+            float *p = x + i0 * s0 + i1 * s1;
+#ifdef __AVX512F__
+            for (long j = 0; j < m; j += 16) {
+                __mmask16 mk = tail_mask(m - j);
+                _mm512_mask_storeu_ps(p + j, mk, elu_512(_mm512_maskz_loadu_ps(mk, p + j)));
+            }
+#else
+#pragma omp simd
+            for (long j = 0; j < m; j++) {
+                float v = p[j];
+                float e = expm1_f(v < 0.0f ? v : 0.0f);
+                p[j] = v > 0.0f ? v : e;
+            }
+#endif
+        }
+    }
+}
+
+/* In place tanh of x[i0, i1, j] (layout as skimo_elu). */
+void skimo_tanh(float *x, long n0, long s0, long n1, long s1, long m) {
+    for (long i0 = 0; i0 < n0; i0++) {
+        for (long i1 = 0; i1 < n1; i1++) {
+            float *p = x + i0 * s0 + i1 * s1;
+#ifdef __AVX512F__
+            for (long j = 0; j < m; j += 16) {
+                __mmask16 mk = tail_mask(m - j);
+                _mm512_mask_storeu_ps(p + j, mk, tanh_512(_mm512_maskz_loadu_ps(mk, p + j)));
+            }
+#else
+#pragma omp simd
+            for (long j = 0; j < m; j++) p[j] = tanh_f(p[j]);
+#endif
+        }
+    }
+}
+
+#define LN_BLOCK 256
+
+/* LayerNorm over the feature dimension of a feature-major activation, then tanh:
+ *   out[e, i, j] = tanh(y[e, i, j] * w[e, i] / sqrt(sum_i y[e, i, j]^2 + eps) + b[e, i])
+ * for e < ne, i < u, j < m; y already centred over i (its layer has centred weights), w the
+ * LayerNorm weight times sqrt(u), eps = u * the LayerNorm epsilon, so this is
+ * tanh(LN(y) * weight + bias). y strides (sye, syu, 1), out strides (soe, sou, 1); out may be
+ * y. Columns go in blocks of LN_BLOCK so the second pass reads y from cache. */
+void skimo_ln_tanh(const float *y, long ne, long sye, long u, long syu, long m, const float *w,
+                   const float *b, float eps, float *out, long soe, long sou) {
+    float rs[LN_BLOCK];
+    for (long e = 0; e < ne; e++) {
+        const float *ye = y + e * sye;
+        float *oe = out + e * soe;
+        const float *we = w + e * u, *be = b + e * u;
+        for (long j0 = 0; j0 < m; j0 += LN_BLOCK) {
+            long bw = m - j0 < LN_BLOCK ? m - j0 : LN_BLOCK;
+            for (long j = 0; j < bw; j++) rs[j] = 0.0f;
+            for (long i = 0; i < u; i++) {
+                const float *row = ye + i * syu + j0;
+#pragma omp simd
+                for (long j = 0; j < bw; j++) rs[j] += row[j] * row[j];
+            }
+#pragma omp simd
+            for (long j = 0; j < bw; j++) rs[j] = 1.0f / __builtin_sqrtf(rs[j] + eps);
+            for (long i = 0; i < u; i++) {
+                const float *row = ye + i * syu + j0;
+                float *orow = oe + i * sou + j0;
+                float wi = we[i], bi = be[i];
+#ifdef __AVX512F__
+                __m512 wv = _mm512_set1_ps(wi), bv = _mm512_set1_ps(bi);
+                for (long j = 0; j < bw; j += 16) {
+                    __mmask16 mk = tail_mask(bw - j);
+                    __m512 sc = _mm512_mul_ps(wv, _mm512_maskz_loadu_ps(mk, rs + j));
+                    __m512 t = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(mk, row + j), sc, bv);
+                    _mm512_mask_storeu_ps(orow + j, mk, tanh_512(t));
+                }
+#else
+#pragma omp simd
+                for (long j = 0; j < bw; j++) orow[j] = tanh_f(row[j] * (wi * rs[j]) + bi);
+#endif
+            }
+        }
+    }
+}
+
+/* y = ELU(x) for n contiguous floats (y may be x). */
+void skimo_elu_out(const float *x, float *y, long n) {
+#ifdef __AVX512F__
+    for (long j = 0; j < n; j += 16) {
+        __mmask16 mk = tail_mask(n - j);
+        _mm512_mask_storeu_ps(y + j, mk, elu_512(_mm512_maskz_loadu_ps(mk, x + j)));
+    }
+#else
+#pragma omp simd
+    for (long j = 0; j < n; j++) {
+        float v = x[j];
+        float e = expm1_f(v < 0.0f ? v : 0.0f);
+        y[j] = v > 0.0f ? v : e;
+    }
+#endif
+}
+
+/* The ELU backward from its output: dst = g * (1 + min(out, 0)) (ELU'(x) = 1 for x > 0, e^x =
+ * out + 1 otherwise), n contiguous floats; dst may be g. */
+void skimo_elu_grad(const float *g, const float *out, float *dst, long n) {
+#pragma omp simd
+    for (long j = 0; j < n; j++) {
+        float o = out[j];
+        float m = o < 0.0f ? o : 0.0f;
+        dst[j] = g[j] * m + g[j];
+    }
+}

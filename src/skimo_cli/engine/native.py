@@ -1,0 +1,321 @@
+"""Native element-wise kernels (``_native.c``), compiled on first use, with a PyTorch fallback.
+
+Why: at the planner's sizes (feature-major [128, 512] activations, ~27 M ELU values per Maze
+plan) eager PyTorch spends about as long on ELU (exp, -1, clamp: three passes) and LayerNorm +
+tanh (seven ops) as on a third of the matmuls. ``_native.c`` does each in one vectorised pass.
+
+How: the first call compiles ``_native.c`` with the system C compiler (``$SKIMO_NATIVE_CC``,
+else ``$CC``, else ``cc`` / ``gcc`` / ``clang`` on PATH) for this CPU (``-march=native``) into
+``$XDG_CACHE_HOME/skimo/native/`` (``~/.cache/skimo/native``; written under a temporary name,
+then renamed, so concurrent processes are safe), keyed by the source, compiler, flags and CPU;
+later processes load the cached library (ctypes). The library is checked against PyTorch on a
+fixed vector before use. No compiler, a failed build or check, a non-CPU / non-float32 tensor,
+or ``SKIMO_NATIVE=0``: the same functions run through PyTorch ops instead (same values to
+float rounding), and :func:`status` says why.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from skimo_cli.paths import default_cache_dir
+
+log = logging.getLogger(__name__)
+
+SOURCE = Path(__file__).with_name("_native.c")
+ENV_SWITCH = "SKIMO_NATIVE"  # "0": never build or use the native kernels
+ENV_CC = "SKIMO_NATIVE_CC"
+_BASE_FLAGS = [
+    "-O3",
+    "-std=c11",
+    "-ffp-contract=fast",
+    "-fPIC",
+    "-shared",
+    "-fno-math-errno",
+    "-fopenmp-simd",
+]
+_X86_FLAGS = ["-march=native", "-mprefer-vector-width=512"]
+
+_lib: ctypes.CDLL | None = None
+_status: str | None = None  # None: not tried yet
+
+
+def _compiler() -> str | None:
+    for cand in (os.environ.get(ENV_CC), os.environ.get("CC"), "cc", "gcc", "clang"):
+        if cand:
+            path = shutil.which(cand.split()[0])
+            if path:
+                return path
+    return None
+
+
+def _cpu_id() -> str:
+    """The CPU model and flags (the build is -march=native), or the machine name."""
+    try:
+        text = Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return platform.machine()
+    keep = [ln for ln in text.splitlines() if ln.startswith(("model name", "flags", "Features"))]
+    return platform.machine() + "\n" + "\n".join(sorted(set(keep)))
+
+
+def _flags() -> list[str]:
+    x86 = platform.machine().lower() in ("x86_64", "amd64", "i686")
+    return _BASE_FLAGS + (_X86_FLAGS if x86 else [])
+
+
+def cache_dir() -> Path:
+    return default_cache_dir() / "native"
+
+
+def _build(cc: str, flags: list[str], out: Path) -> None:
+    """Compile SOURCE to ``out`` atomically (temporary name in the same folder, then rename)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=out.stem + ".", suffix=".tmp.so", dir=out.parent)
+    os.close(fd)
+    try:
+        proc = subprocess.run(
+            [cc, *flags, str(SOURCE), "-o", tmp, "-lm"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        if proc.returncode != 0:
+            last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
+            raise OSError(f"{Path(cc).name} exited with {proc.returncode}: {last}")
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+_ARGS_ND = [ctypes.c_void_p] + [ctypes.c_long] * 5
+
+
+def _bind(lib: ctypes.CDLL) -> None:
+    lib.skimo_native_version.restype = ctypes.c_int
+    for name in ("skimo_elu", "skimo_tanh"):
+        fn = getattr(lib, name)
+        fn.argtypes, fn.restype = _ARGS_ND, None
+    lib.skimo_ln_tanh.argtypes = (
+        [ctypes.c_void_p] + [ctypes.c_long] * 5 + [ctypes.c_void_p] * 2 + [ctypes.c_float]
+    ) + [ctypes.c_void_p, ctypes.c_long, ctypes.c_long]
+    lib.skimo_ln_tanh.restype = None
+    lib.skimo_elu_out.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long]
+    lib.skimo_elu_out.restype = None
+    lib.skimo_elu_grad.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_long]
+    lib.skimo_elu_grad.restype = None
+
+
+def _self_check(lib: ctypes.CDLL) -> str | None:
+    """Compare the kernels with PyTorch on values spanning their range; None when they agree."""
+    x = torch.cat([torch.linspace(-30.0, 30.0, 4001), torch.tensor([0.0, -0.0, 1e-7, -1e-7])])
+    ref_elu = torch.where(x > 0, x, torch.expm1(x))
+    got = x.clone()
+    lib.skimo_elu(got.data_ptr(), 1, 0, 1, 0, got.numel())
+    if not torch.allclose(got, ref_elu, rtol=2e-6, atol=1e-7):
+        return f"ELU differs from PyTorch by {float((got - ref_elu).abs().max()):.3g}"
+    got = x.clone()
+    lib.skimo_tanh(got.data_ptr(), 1, 0, 1, 0, got.numel())
+    ref = torch.tanh(x)
+    if not torch.allclose(got, ref, rtol=2e-6, atol=1e-7):
+        return f"tanh differs from PyTorch by {float((got - ref).abs().max()):.3g}"
+    return None
+
+
+def _load() -> tuple[ctypes.CDLL | None, str]:
+    if os.environ.get(ENV_SWITCH, "1").strip() == "0":
+        return None, f"off ({ENV_SWITCH}=0)"
+    cc = _compiler()
+    if cc is None:
+        return None, "off (no C compiler found: install gcc or clang, or set SKIMO_NATIVE_CC)"
+    flags = _flags()
+    try:
+        stat = os.stat(cc)
+        key = hashlib.sha256(
+            b"\0".join(
+                [
+                    SOURCE.read_bytes(),
+                    f"{os.path.realpath(cc)}:{stat.st_size}:{stat.st_mtime_ns}".encode(),
+                    " ".join(flags).encode(),
+                    _cpu_id().encode(),
+                ]
+            )
+        ).hexdigest()[:16]
+        path = cache_dir() / f"skimo_native-{key}.so"
+        if not path.exists():
+            try:
+                _build(cc, flags, path)
+            except OSError:
+                if flags == _BASE_FLAGS:
+                    raise
+                flags = _BASE_FLAGS  # e.g. a compiler without -march=native: portable build
+                _build(cc, flags, path)
+        lib = ctypes.CDLL(str(path))
+        _bind(lib)
+    except (OSError, subprocess.SubprocessError, AttributeError) as exc:
+        return None, f"off (build or load failed: {exc})"
+    problem = _self_check(lib)
+    if problem is not None:
+        return None, f"off (self-check failed: {problem})"
+    arch = " ".join(flags[len(_BASE_FLAGS) :]) or "portable flags"
+    return lib, f"on ({path.name}, {Path(cc).name}, {arch})"
+
+
+def library() -> ctypes.CDLL | None:
+    """The loaded kernel library, building it on first use; None when unavailable."""
+    global _lib, _status
+    if _status is None:
+        _lib, _status = _load()
+        (log.debug if _lib is not None else log.info)("native kernels: %s", _status)
+    return _lib
+
+
+def status() -> str:
+    """One line: whether the native kernels are in use, and why not."""
+    library()
+    assert _status is not None
+    return _status
+
+
+def reset() -> None:
+    """Forget the loaded library (tests: re-read the environment on the next call)."""
+    global _lib, _status
+    _lib, _status = None, None
+
+
+# ------------------------------------------------------------------------------------------------
+# Tensor wrappers
+
+
+def _layout(x: Tensor) -> tuple[int, int, int, int, int] | None:
+    """(n0, s0, n1, s1, m) of a float32 CPU tensor of <= 3 dims whose last dim is contiguous."""
+    if x.dtype != torch.float32 or x.device.type != "cpu" or x.dim() > 3 or x.numel() == 0:
+        return None
+    if x.dim() == 0:
+        return (1, 0, 1, 0, 1)
+    if x.shape[-1] > 1 and x.stride(-1) != 1:
+        return None
+    shape, strides = [1, 1, *x.shape][-3:], [0, 0, *x.stride()][-3:]
+    return (shape[0], strides[0], shape[1], strides[1], shape[2])
+
+
+_ZERO: dict[tuple[torch.dtype, torch.device], Tensor] = {}
+
+
+def _torch_elu_(x: Tensor, scratch: Tensor | None = None) -> None:
+    """ELU in place with PyTorch ops: clamp(x, 0, e^x - 1) (see nets._elu_)."""
+    key = (x.dtype, x.device)
+    z = _ZERO.get(key)
+    if z is None:
+        z = _ZERO[key] = torch.zeros((), dtype=x.dtype, device=x.device)
+    t = torch.exp(x, out=scratch).sub_(1.0)
+    torch.clamp(x, min=z, max=t, out=x)
+
+
+def elu_(x: Tensor, scratch: Tensor | None = None) -> Tensor:
+    """ELU (alpha = 1) in place; x: any float tensor (the native kernel: float32 on CPU, <= 3
+    dims, last dim contiguous, see _serial; otherwise PyTorch ops, using ``scratch`` of x's
+    shape when given)."""
+    lib, lay = library(), _layout(x)
+    if lib is None or lay is None or not _serial(x.numel()):
+        _torch_elu_(x, scratch)
+    else:
+        lib.skimo_elu(x.data_ptr(), *lay)
+    return x
+
+
+# PyTorch splits an element-wise op over its intra-op threads from this many elements (ATen's
+# GRAIN_SIZE); the native kernels are single-threaded, so with more than one torch thread they
+# take only smaller tensors (measured: Maze pre-training on 2 threads was 10-15 % slower with
+# native ELU on its 256 k-element chunks, 5 % faster on 1 thread).
+PARALLEL_GRAIN = 32768
+
+
+def _serial(numel: int) -> bool:
+    """Whether a single-threaded kernel over ``numel`` elements loses nothing to PyTorch."""
+    return numel < PARALLEL_GRAIN or torch.get_num_threads() == 1
+
+
+def _flat(x: Tensor) -> bool:
+    return x.dtype == torch.float32 and x.device.type == "cpu" and x.is_contiguous()
+
+
+def try_elu_out(x: Tensor, out: Tensor) -> bool:
+    """out = ELU(x) with the native kernel when it applies (contiguous float32 CPU tensors of
+    one shape; out may be x); False (nothing written) otherwise."""
+    lib = library()
+    if lib is None or not (_flat(x) and _flat(out)) or x.shape != out.shape:
+        return False
+    if not _serial(x.numel()):
+        return False
+    lib.skimo_elu_out(x.data_ptr(), out.data_ptr(), x.numel())
+    return True
+
+
+def try_elu_grad(g: Tensor, out: Tensor, dst: Tensor) -> bool:
+    """dst = g * ELU'(x) = g * (1 + min(out, 0)) from the ELU output ``out`` with the native
+    kernel when it applies (as :func:`try_elu_out`; dst may be g); False otherwise."""
+    lib = library()
+    if lib is None or not (_flat(g) and _flat(out) and _flat(dst)):
+        return False
+    if not g.shape == out.shape == dst.shape or not _serial(g.numel()):
+        return False
+    lib.skimo_elu_grad(g.data_ptr(), out.data_ptr(), dst.data_ptr(), g.numel())
+    return True
+
+
+def tanh_(x: Tensor) -> Tensor:
+    """tanh in place."""
+    lib, lay = library(), _layout(x)
+    if lib is None or lay is None or not _serial(x.numel()):
+        return x.tanh_()
+    lib.skimo_tanh(x.data_ptr(), *lay)
+    return x
+
+
+def _torch_ln_tanh(y: Tensor, w: Tensor, b: Tensor, eps: float, out: Tensor) -> None:
+    r = y.square().sum(-2, keepdim=True).add_(eps).rsqrt_()  # [..., 1, M]
+    torch.tanh(torch.addcmul(b[..., None], y, w[..., None] * r), out=out)
+
+
+def try_ln_tanh(y: Tensor, w: Tensor, b: Tensor, eps: float, out: Tensor) -> bool:
+    """:func:`ln_tanh_` with the native kernel when it applies; False (nothing written) else."""
+    lib, ly, lo = library(), _layout(y), _layout(out)
+    if lib is None or ly is None or lo is None or not _serial(y.numel()):
+        return False
+    if (ly[0], ly[2], ly[4]) != (lo[0], lo[2], lo[4]) or w.numel() != ly[0] * ly[2]:
+        return False
+    if not (w.dtype == b.dtype == torch.float32 and w.is_contiguous() and b.is_contiguous()):
+        return False
+    if b.numel() != w.numel():
+        return False
+    n0, s0, u, s1, m = ly
+    lib.skimo_ln_tanh(
+        y.data_ptr(), n0, s0, u, s1, m, w.data_ptr(), b.data_ptr(), float(eps),
+        out.data_ptr(), lo[1], lo[3],
+    )  # fmt: skip
+    return True
+
+
+def ln_tanh_(y: Tensor, w: Tensor, b: Tensor, eps: float, out: Tensor) -> Tensor:
+    """out = tanh(y * w / sqrt(sum_i y_i^2 + eps) + b), the sum over dim -2; returns out.
+
+    y, out: [u, M] or [E, u, M] (out may be y); w, b: [u] or [E, u], contiguous. With y
+    centred over dim -2, w = LayerNorm weight * sqrt(u) and eps = u * LayerNorm eps, this is
+    tanh(LayerNorm(y) * weight + bias) of feature-major activations (features on dim -2).
+    """
+    if not try_ln_tanh(y, w, b, eps, out):
+        _torch_ln_tanh(y, w.view(y.shape[:-1]), b.view(y.shape[:-1]), eps, out)
+    return out

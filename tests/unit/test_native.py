@@ -1,0 +1,231 @@
+"""The native element-wise kernels (engine/native.py, engine/_native.c): values against PyTorch
+over the whole float range, strided views, the LayerNorm + tanh kernel, the ELU gradient, the
+thread rule, and the build: cached, switched off, no compiler, a failing compiler, a failed
+self-check -- each of which must leave the same functions working through PyTorch."""
+
+from __future__ import annotations
+
+import stat
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from skimo_cli.engine import native, nets
+
+needs_native = pytest.mark.skipif(
+    native.library() is None, reason=f"native kernels unavailable here: {native.status()}"
+)
+
+
+@pytest.fixture
+def fresh_native(monkeypatch, tmp_path):
+    """A private cache folder and a forgotten library; the process's state comes back after."""
+    saved = (native._lib, native._status)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    native.reset()
+    yield tmp_path / "cache" / "skimo" / "native"
+    native._lib, native._status = saved
+
+
+@pytest.fixture
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _special() -> torch.Tensor:
+    tiny = torch.finfo(torch.float32).tiny
+    return torch.cat(
+        [
+            torch.linspace(-100.0, 100.0, 20001),
+            torch.logspace(-30, 1, 500),
+            -torch.logspace(-30, 1, 500),
+            torch.tensor([0.0, -0.0, tiny, -tiny, tiny / 8, -tiny / 8, 88.0, -88.0, 1e30, -1e30]),
+        ]
+    )
+
+
+def _assert_ulps(got: torch.Tensor, ref64: torch.Tensor, ulps: float) -> None:
+    """|got - ref| <= ulps * eps * max(|ref|, tiny) element-wise (ref in float64)."""
+    eps = torch.finfo(torch.float32).eps
+    tol = ulps * eps * ref64.abs().clamp_min(torch.finfo(torch.float32).tiny)
+    err = (got.double() - ref64).abs()
+    worst = int(torch.argmax(err / tol))
+    assert bool((err <= tol).all()), (
+        f"x-index {worst}: got {float(got[worst])!r}, want {float(ref64[worst])!r}"
+    )
+
+
+@needs_native
+def test_elu_and_tanh_match_float64_over_the_float_range(one_thread):
+    x = _special()
+    got = native.elu_(x.clone())
+    ref = torch.where(x.double() > 0, x.double(), torch.expm1(x.double()))
+    _assert_ulps(got, ref, 2.0)
+    got = native.tanh_(x.clone())
+    _assert_ulps(got, torch.tanh(x.double()), 2.0)
+    # every odd-size tail of the 16-wide loop
+    for n in range(1, 40):
+        y = torch.randn(n) * 3
+        assert torch.allclose(native.elu_(y.clone()), F.elu(y), rtol=3e-7, atol=1e-7)
+
+
+@needs_native
+def test_non_finite_values(one_thread):
+    x = torch.tensor([float("inf"), float("-inf"), float("nan"), -1e38, 1e38])
+    elu = native.elu_(x.clone())
+    assert elu[0] == float("inf") and elu[1] == -1.0 and elu[2].isnan()
+    assert elu[3] == -1.0 and elu[4] == 1e38
+    th = native.tanh_(x.clone())
+    assert th[0] == 1.0 and th[1] == -1.0 and th[2].isnan() and th[3] == -1.0 and th[4] == 1.0
+
+
+@needs_native
+def test_elu_on_a_strided_view_writes_only_the_view(one_thread):
+    g = torch.Generator().manual_seed(0)
+    buf = torch.randn(2, 129, 37, generator=g) * 4
+    before = buf.clone()
+    view = buf[:, :128]  # strides (129*37, 37, 1): two blocks of a bigger buffer
+    native.elu_(view)
+    assert torch.equal(buf[:, 128], before[:, 128])  # the row under the view untouched
+    assert torch.allclose(view, F.elu(before[:, :128]), rtol=3e-7, atol=1e-7)
+    # a column slice (last dim not contiguous) goes through PyTorch, same values
+    col = buf.clone()[0, :, ::2]
+    assert native._layout(col) is None
+    assert torch.allclose(native.elu_(col.clone()), F.elu(col), atol=1e-7)
+
+
+def _ln_tanh_reference(y, weight, bias, eps):
+    """tanh(LayerNorm over dim -2 of y [E, u, M]) with F.layer_norm, in float64."""
+    yt = y.double().transpose(-1, -2)  # [E, M, u]
+    u = y.shape[-2]
+    out = F.layer_norm(yt, (u,), eps=eps) * weight.double()[:, None] + bias.double()[:, None]
+    return torch.tanh(out).transpose(-1, -2)
+
+
+@needs_native
+@pytest.mark.parametrize(("e", "u", "m"), [(1, 128, 300), (2, 32, 537), (1, 7, 1), (2, 16, 17)])
+def test_ln_tanh_matches_layer_norm(one_thread, e, u, m):
+    g = torch.Generator().manual_seed(e * 1000 + m)
+    y = torch.randn(e, u, m, generator=g) * 3
+    y = y - y.mean(-2, keepdim=True)  # centred, as the planner's centred weights give
+    weight = torch.rand(e, u, generator=g) + 0.5
+    bias = torch.randn(e, u, generator=g)
+    eps = 1e-5
+    ref = _ln_tanh_reference(y, weight, bias, eps)
+    w, b = (weight * u**0.5).contiguous(), bias.contiguous()
+    out = torch.empty_like(y)
+    assert native.try_ln_tanh(y, w, b, u * eps, out)
+    assert torch.allclose(out.double(), ref, atol=2e-6)
+    same = y.clone()  # out may be y
+    native.ln_tanh_(same, w, b, u * eps, same)
+    assert torch.equal(same, out)
+    if e == 1:  # 2-D [u, M] with [u] parameters: the same
+        out2 = torch.empty(u, m)
+        native.ln_tanh_(y[0], w[0], b[0], u * eps, out2)
+        assert torch.equal(out2, out[0])
+
+
+@needs_native
+def test_elu_gradient_and_forward_match_autograd(one_thread):
+    g = torch.Generator().manual_seed(3)
+    x = (torch.randn(300, 70, generator=g) * 3).requires_grad_()
+    up = torch.randn(300, 70, generator=g)
+    y = nets.activation_fn("elu")(x)
+    (gx,) = torch.autograd.grad(y, x, up)
+    x2 = x.detach().clone().requires_grad_()
+    y2 = F.elu(x2)
+    (gx2,) = torch.autograd.grad(y2, x2, up)
+    assert torch.allclose(y, y2, rtol=3e-7, atol=1e-7)
+    assert torch.allclose(gx, gx2, rtol=1e-6, atol=1e-7)
+    # the fused MLP's output-form derivative, native and PyTorch
+    out = F.elu(torch.randn(64, 33, generator=g))
+    gg = torch.randn(64, 33, generator=g)
+    want = gg * torch.where(out > 0, torch.ones_like(out), out + 1)
+    assert torch.allclose(nets._mul_act_grad("elu", gg, out), want, rtol=1e-6, atol=1e-7)
+
+
+@needs_native
+def test_single_thread_kernels_leave_big_tensors_to_torch_threads():
+    before = torch.get_num_threads()
+    try:
+        big = torch.randn(native.PARALLEL_GRAIN)
+        small = torch.randn(native.PARALLEL_GRAIN - 1)
+        torch.set_num_threads(2)
+        assert not native.try_elu_out(big, big.clone())
+        assert native.try_elu_out(small, small.clone())
+        torch.set_num_threads(1)
+        assert native.try_elu_out(big, big.clone())
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_switched_off_by_environment(fresh_native, monkeypatch, one_thread):
+    monkeypatch.setenv(native.ENV_SWITCH, "0")
+    assert native.library() is None
+    assert native.status() == f"off ({native.ENV_SWITCH}=0)"
+    x = torch.randn(3, 50) * 3
+    assert torch.allclose(native.elu_(x.clone()), F.elu(x), atol=1e-6)
+    assert not native.try_elu_out(x, x.clone())
+    assert not fresh_native.exists()  # nothing was built
+
+
+def test_no_compiler(fresh_native, monkeypatch):
+    for var in (native.ENV_CC, "CC"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("PATH", str(fresh_native.parent))  # no cc / gcc / clang there
+    assert native.library() is None
+    assert native.status().startswith("off (no C compiler found")
+
+
+def test_failing_compiler_falls_back_and_leaves_nothing(fresh_native, monkeypatch, tmp_path):
+    fake = tmp_path / "fakecc"
+    fake.write_text("#!/bin/sh\necho 'fakecc: error: no such thing' >&2\nexit 1\n")
+    fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
+    monkeypatch.setenv(native.ENV_CC, str(fake))
+    assert native.library() is None
+    msg = native.status()
+    assert msg.startswith("off (build or load failed: fakecc exited with 1")
+    assert "no such thing" in msg
+    assert list(fresh_native.glob("*")) == []  # no half-written library
+    x = torch.randn(10)
+    assert torch.allclose(native.elu_(x.clone()), F.elu(x), atol=1e-6)
+
+
+@needs_native
+def test_build_is_cached_per_source(fresh_native, monkeypatch):
+    assert native.library() is not None
+    built = list(fresh_native.glob("skimo_native-*.so"))
+    assert len(built) == 1 and native.status().startswith(f"on ({built[0].name}")
+    calls: list[Path] = []
+
+    def recording_build(cc, flags, out):
+        calls.append(out)
+        raise OSError("not built in this test")
+
+    monkeypatch.setattr(native, "_build", recording_build)
+    native.reset()
+    assert native.library() is not None and calls == []  # loaded from the cache, no build
+    src = fresh_native.parent / "changed.c"  # another source text: another key, a new build
+    src.write_text(native.SOURCE.read_text() + "\n/* changed */\n")
+    monkeypatch.setattr(native, "SOURCE", src)
+    native.reset()
+    assert native.library() is None
+    assert calls and calls[0].parent == fresh_native and calls[0] != built[0]
+    assert native.status() == "off (build or load failed: not built in this test)"
+
+
+@needs_native
+def test_failed_self_check_disables(fresh_native, monkeypatch):
+    monkeypatch.setattr(native, "_self_check", lambda lib: "ELU differs from PyTorch by 1")
+    assert native.library() is None
+    assert native.status() == "off (self-check failed: ELU differs from PyTorch by 1)"
+
+
+@needs_native
+def test_source_ships_with_the_package():
+    assert native.SOURCE.is_file() and native.SOURCE.parent == Path(native.__file__).parent
