@@ -331,6 +331,34 @@ def test_fused_evaluator_matches_plain(name, overlays, use_native, monkeypatch):
     assert torch.allclose(a[0], b[0], atol=1e-5) and torch.allclose(a[1], b[1], atol=1e-5)
 
 
+def test_packed_weights_follow_parameter_updates():
+    """The fused evaluator's packed weights are cached between plans; an optimiser step or a
+    state-dict load must be seen by the next plan (as a fresh PlannerModel sees it)."""
+    preset = load_preset("maze", ["debug"])
+    model = build_model(preset)
+    h0 = model.encode(torch.tensor([5.0, 5.0, 0.0, 0.0])).detach()
+    fns = P.PlannerModel.from_model(model, model.prior)
+    a = _plan_all(fns, h0, preset.cem, seed=1)
+    packed = fns.fused.cache["packed"][1]
+    _assert_same_plan(_plan_all(fns, h0, preset.cem, seed=1), a)
+    assert fns.fused.cache["packed"][1] is packed  # unchanged parameters: reused
+
+    original = {k: v.clone() for k, v in model.state_dict().items()}
+    opt = torch.optim.SGD(model.parameters(), lr=0.05)
+    loss = sum((prm * torch.randn(prm.shape, generator=gen(3))).sum() for prm in model.parameters())
+    loss.backward()
+    opt.step()  # in place, under no_grad: bumps every parameter's version counter
+    b = _plan_all(fns, h0, preset.cem, seed=1)
+    assert fns.fused.cache["packed"][1] is not packed
+    _assert_same_plan(
+        b, _plan_all(P.PlannerModel.from_model(model, model.prior), h0, preset.cem, 1)
+    )
+    assert not torch.equal(a[2]["elite_returns"], b[2]["elite_returns"])
+
+    model.load_state_dict(original)  # back to the first weights (copy_ into the parameters)
+    _assert_same_plan(_plan_all(fns, h0, preset.cem, seed=1), a)
+
+
 @pytest.mark.parametrize("fused", [True, False])
 @pytest.mark.parametrize("n", [1, 3])
 def test_no_policy_trajectories(debug_model, fused, n):

@@ -82,10 +82,10 @@ static inline __m512 expm1_512(__m512 v) {
     return _mm512_fmadd_ps(s, q, _mm512_sub_ps(s, one));    /* 2^k (e^r - 1) + 2^k - 1 */
 }
 
+/* ELU(x) = max(x, e^min(x,0) - 1): for x > 0 the second term is 0 < x; for x <= 0 it is
+ * e^x - 1 >= x. max returns its second operand x when either is NaN, so NaN passes through. */
 static inline __m512 elu_512(__m512 x) {
-    __m512 e = expm1_512(_mm512_min_ps(x, _mm512_setzero_ps()));
-    /* x where !(x <= 0): x > 0, and NaN passes through */
-    return _mm512_mask_blend_ps(_mm512_cmp_ps_mask(x, _mm512_setzero_ps(), _CMP_NLE_UQ), e, x);
+    return _mm512_max_ps(expm1_512(_mm512_min_ps(x, _mm512_setzero_ps())), x);
 }
 
 static inline __m512 tanh_512(__m512 t) {

@@ -24,6 +24,8 @@ import platform
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -274,6 +276,18 @@ def try_elu_grad(g: Tensor, out: Tensor, dst: Tensor) -> bool:
         return False
     lib.skimo_elu_grad(g.data_ptr(), out.data_ptr(), dst.data_ptr(), g.numel())
     return True
+
+
+def bind_elu_(x: Tensor, scratch: Tensor | None = None) -> Callable[[], None]:
+    """A no-argument callable applying :func:`elu_` to the fixed tensor (view) ``x``, with the
+    kernel choice and layout resolved once: in a hot loop a call is one ctypes call. The
+    callable keeps ``x`` (and ``scratch``) alive."""
+    lib, lay = library(), _layout(x)
+    if lib is None or lay is None or not _serial(x.numel()):
+        return partial(_torch_elu_, x, scratch)
+    call = partial(lib.skimo_elu, x.data_ptr(), *lay)
+    call.keep = x  # type: ignore[attr-defined]  # the pointer's owner stays alive
+    return call
 
 
 def tanh_(x: Tensor) -> Tensor:

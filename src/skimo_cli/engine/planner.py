@@ -62,7 +62,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple, Protocol, cast
 
 import torch
@@ -169,6 +169,8 @@ class SkiMoHeads:
     policy: SkillPrior
     activation: str
     steps_per_skill: int = 1
+    # the fused evaluator's packed weights, keyed by the parameters' versions (see _packed)
+    cache: dict = field(default_factory=dict, compare=False, repr=False)
 
     def linears(
         self,
@@ -465,6 +467,24 @@ def _act_(name: str, x: Tensor, tmp: Tensor) -> None:
         x.tanh_()
 
 
+def _bound_act(name: str, x: Tensor, tmp: Tensor) -> Callable[[], None]:
+    """:func:`_act_` of the fixed view x (scratch tmp), resolved once (hot loops)."""
+    if name == "elu":
+        return native.bind_elu_(x, tmp)
+    return x.relu_ if name == "relu" else x.tanh_
+
+
+class _Pair:
+    """Two ping-pong activation buffers [..., rows + 1, M] (ones row last): ``full[i]``, the
+    rows above the ones ``head[i]`` (a layer's output) and ``act[i]()``, head i's in-place
+    activation (the other head is its scratch)."""
+
+    def __init__(self, bufs: list[Tensor], act: str) -> None:
+        self.full = bufs
+        self.head = [b[..., :-1, :] for b in bufs]
+        self.act = [_bound_act(act, self.head[i], self.head[1 - i]) for i in (0, 1)]
+
+
 def _aug(w: Tensor, b: Tensor) -> Tensor:
     """[in, out] weight, [out] bias -> feature-major packed [out, in + 1] = [W^T | b]."""
     return torch.cat([w.T, b[:, None]], 1)
@@ -505,6 +525,71 @@ def _with_ones(like: Tensor, *shape: int) -> Tensor:
     return buf
 
 
+class _Packed:
+    """The fused evaluator's packed weights: copies of the SkiMo modules' parameters
+    (feature-major [out, in + 1] = [W^T | b]; see :class:`_FusedEvaluator`). They depend on
+    the parameters only, so :func:`_packed` keeps one set per :class:`SkiMoHeads` and rebuilds
+    it when any parameter changed (an optimiser step or a load bumps its version counter)."""
+
+    def __init__(self, heads: SkiMoHeads, d_h: int) -> None:
+        rew, cri = heads.reward, heads.critic
+        d_lin, r_lin, q_lin, p_lin = heads.linears()
+        u, uq = d_lin[0].out_dim, cri.hidden_dim
+        self.u = u
+        w1d = _aug_first(d_lin[0].weight, d_lin[0].bias, d_h)  # [u, d_h+1+Z]
+        w1r = _aug_first(*_centred(rew.first.weight[0], rew.first.bias[0, 0]), d_h)
+        ones_row = torch.zeros_like(w1d[:1])
+        ones_row[0, d_h] = 1.0
+        w1 = torch.cat([w1d, ones_row, w1r])  # [2u+1, d_h+1+Z] on [h; 1; z]
+        self.w1 = w1
+        self.w1z = w1[:, d_h + 1 :].contiguous()  # [2u+1, Z]
+        self.w_last_d = _aug(d_lin[-1].weight, d_lin[-1].bias)  # [d_h, u+1]
+        self.w_comp = w1[:, :d_h] @ self.w_last_d  # [2u+1, u+1] on [a; 1]: layer 1 after D
+        self.w_comp[:, -1] += w1[:, d_h]
+        self.w_hid = [  # D's and R's hidden layer i, stacked: [2, u, u+1]
+            torch.stack(
+                [
+                    _aug(d_lin[i].weight, d_lin[i].bias),
+                    _aug(r_lin[i - 1].weight[0], r_lin[i - 1].bias[0, 0]),
+                ]
+            )
+            for i in range(1, len(d_lin) - 1)
+        ]
+        self.w_last_r = _aug(r_lin[-1].weight[0], r_lin[-1].bias[0, 0])  # [1, u+1]
+        self.w_pi = [_aug(lay.weight, lay.bias) for lay in p_lin]  # [out, in+1]
+        self.w1q = torch.cat(  # both Q heads' first layers, centred per head: [2uq, d_h+1+Z]
+            [_aug_first(*_centred(cri.first.weight[e], cri.first.bias[e, 0]), d_h) for e in (0, 1)]
+        )
+        self.w_hid_q = [  # [2, uq, uq+1] ..., the last [2, 1, uq+1]
+            torch.stack([_aug(lay.weight[e], lay.bias[e, 0]) for e in (0, 1)]) for lay in q_lin
+        ]
+        # LayerNorm affine: w times sqrt(u) (see _layer_norm_tanh), eps times u.
+        self.ln_r_w = rew.ln_weight[0, 0][:, None] * math.sqrt(u)  # [u, 1]
+        self.ln_r_b = rew.ln_bias[0, 0].clone()  # [u]
+        self.ln_q_w = cri.ln_weight.transpose(1, 2) * math.sqrt(uq)  # [2, uq, 1]
+        self.ln_q_b = cri.ln_bias[:, 0].clone()  # [2, uq]
+        self.ln_eps_r = w1.new_full((), u * LN_EPS)
+        self.ln_eps_q = w1.new_full((), uq * LN_EPS)
+        # the same for the native kernel (native.try_ln_tanh): [u] / [2, uq], contiguous
+        self.ln_r_nat = (self.ln_r_w.reshape(u).contiguous(), self.ln_r_b, u * LN_EPS)
+        self.ln_q_nat = (self.ln_q_w.reshape(2, uq).contiguous(), self.ln_q_b, uq * LN_EPS)
+
+
+def _packed(heads: SkiMoHeads, d_h: int) -> _Packed:
+    """The packed weights of ``heads``, rebuilt only when a parameter changed (its storage or
+    its version counter, which every in-place update through PyTorch bumps)."""
+    mods = (heads.dynamics, heads.reward, heads.critic, heads.policy)
+    params = [prm for m in mods for prm in m.parameters()]
+    key = (d_h, tuple((prm.data_ptr(), prm._version, prm.dtype) for prm in params))
+    hit = heads.cache.get("packed")
+    if hit is not None and hit[0] == key:
+        return hit[1]
+    with torch.no_grad():
+        pk = _Packed(heads, d_h)
+    heads.cache["packed"] = (key, pk)
+    return pk
+
+
 class _FusedEvaluator:
     """G for all candidates through the SkiMo modules' packed weights (same values as
     :class:`_PlainEvaluator` up to float rounding).
@@ -543,65 +628,24 @@ class _FusedEvaluator:
         self.n, self.s, self.p, self.gamma_n = n, s, p, gamma**n
         c = s + p
         d_h = h0.shape[0]
-        dyn, rew, cri, pol = heads.dynamics, heads.reward, heads.critic, heads.policy
-        d_lin, r_lin, q_lin, p_lin = heads.linears()
+        pol = heads.policy
         self.act, self.p_act, self.head = heads.activation, pol.mlp.activation, pol.head
-        u, uq, up = d_lin[0].out_dim, cri.hidden_dim, p_lin[0].out_dim
-        z = dyn.in_dim - d_h
-        self.d_h, self.z_dim = d_h, z
+        u, uq = heads.dynamics.layers[0].out_dim, heads.critic.hidden_dim
+        up = pol.mlp.layers[0].out_dim
+        z = heads.dynamics.in_dim - d_h
+        self.d_h, self.z_dim, self.u = d_h, z, u
 
-        # -- packed weights: copies of the live parameters, for this call only ----------------
-        w1d = _aug_first(d_lin[0].weight, d_lin[0].bias, d_h)  # [u, d_h+1+Z]
-        w1r = _aug_first(*_centred(rew.first.weight[0], rew.first.bias[0, 0]), d_h)
-        ones_row = torch.zeros_like(w1d[:1])
-        ones_row[0, d_h] = 1.0
-        w1 = torch.cat([w1d, ones_row, w1r])  # [2u+1, d_h+1+Z] on [h; 1; z]
-        self.w1, self.u = w1, u
-        self.w1z = w1[:, d_h + 1 :].contiguous()  # [2u+1, Z]
+        # -- packed weights (copies of the live parameters, cached while they are unchanged) --
+        pk = _packed(heads, d_h)
+        self.w1, self.w1z, self.w_last_d, self.w_comp = pk.w1, pk.w1z, pk.w_last_d, pk.w_comp
+        self.w_hid, self.w_last_r, self.w_pi = pk.w_hid, pk.w_last_r, pk.w_pi
+        self.w1q, self.w_hid_q = pk.w1q, pk.w_hid_q
+        self.ln_r_nat, self.ln_q_nat = pk.ln_r_nat, pk.ln_q_nat
         hrow = torch.cat([h0, h0.new_ones(1)])
-        self.w0 = torch.cat([(w1[:, : d_h + 1] @ hrow)[:, None], self.w1z], 1)  # on [1; z_0]
-        self.w_last_d = _aug(d_lin[-1].weight, d_lin[-1].bias)  # [d_h, u+1]
-        self.w_comp = w1[:, :d_h] @ self.w_last_d  # [2u+1, u+1] on [a; 1]: layer 1 after D
-        self.w_comp[:, -1] += w1[:, d_h]
-        self.w_hid = [  # D's and R's hidden layer i, stacked: [2, u, u+1]
-            torch.stack(
-                [
-                    _aug(d_lin[i].weight, d_lin[i].bias),
-                    _aug(r_lin[i - 1].weight[0], r_lin[i - 1].bias[0, 0]),
-                ]
-            )
-            for i in range(1, len(d_lin) - 1)
-        ]
-        self.w_last_r = _aug(r_lin[-1].weight[0], r_lin[-1].bias[0, 0])  # [1, u+1]
-        self.w_pi = [_aug(lay.weight, lay.bias) for lay in p_lin]  # [out, in+1]
-        self.w1q = torch.cat(  # both Q heads' first layers, centred per head: [2uq, d_h+1+Z]
-            [_aug_first(*_centred(cri.first.weight[e], cri.first.bias[e, 0]), d_h) for e in (0, 1)]
-        )
-        self.w_hid_q = [  # [2, uq, uq+1] ..., the last [2, 1, uq+1]
-            torch.stack([_aug(lay.weight[e], lay.bias[e, 0]) for e in (0, 1)]) for lay in q_lin
-        ]
-        # LayerNorm affine (w times sqrt(u), see _layer_norm_tanh; b expanded over columns).
-        self.ln_r = (
-            rew.ln_weight[0, 0][:, None] * math.sqrt(u),  # [u, 1]
-            rew.ln_bias[0, 0][:, None].expand(u, s).contiguous(),  # [u, S]
-            h0.new_full((), u * LN_EPS),
-        )
-        self.ln_q = (
-            cri.ln_weight.transpose(1, 2) * math.sqrt(uq),  # [2, uq, 1]
-            cri.ln_bias.transpose(1, 2).expand(2, uq, c).contiguous(),  # [2, uq, C]
-            h0.new_full((), uq * LN_EPS),
-        )
-        # The same for the native kernel (native.ln_tanh_): [u] / [2, uq] weight and bias.
-        self.ln_r_nat = (
-            (rew.ln_weight[0, 0] * math.sqrt(u)).contiguous(),
-            rew.ln_bias[0, 0].contiguous(),
-            u * LN_EPS,
-        )
-        self.ln_q_nat = (
-            (cri.ln_weight[:, 0] * math.sqrt(uq)).contiguous(),
-            cri.ln_bias[:, 0].contiguous(),
-            uq * LN_EPS,
-        )
+        self.w0 = torch.cat([(pk.w1[:, : d_h + 1] @ hrow)[:, None], pk.w1z], 1)  # on [1; z_0]
+        # LayerNorm affine for the PyTorch path (see _layer_norm_tanh): b expanded over columns.
+        self.ln_r = (pk.ln_r_w, pk.ln_r_b[:, None].expand(u, s).contiguous(), pk.ln_eps_r)
+        self.ln_q = (pk.ln_q_w, pk.ln_q_b[:, :, None].expand(2, uq, c).contiguous(), pk.ln_eps_q)
 
         # -- buffers -----------------------------------------------------------------------------
         new = h0.new_empty
@@ -609,13 +653,23 @@ class _FusedEvaluator:
         self.x0[0] = 1.0
         self.st = [_Stack.of(_with_ones(h0, 2, u + 1, s)) for _ in range(2)]
         self.tmp = new(u, s)
+        # the stacks' activations, bound once: both heads' [2, u, S] (scratch: the other
+        # stack's), and D's first layer [u, S] (scratch: tmp)
+        self.st_act = [_bound_act(self.act, self.st[i].act, self.st[1 - i].act) for i in (0, 1)]
+        self.st_act_d = [_bound_act(self.act, st.d_act, self.tmp) for st in self.st]
         self.rw = new(n, s)  # r_j of the samples
+        self.rw_rows = list(self.rw.split(1))  # [1, S] each
         self.ta = new(d_h + 1 + z, c)  # [h_n; 1; a_n] of every candidate
         self.ta[d_h] = 1.0
         self.t = self.ta[: d_h + 1]  # [h_n; 1]
-        self.p_buf = [_with_ones(h0, up + 1, c) for _ in range(2)]
+        self.a_n = self.ta[d_h + 1 :]  # [Z, C]
+        self.h_n_s = self.t[:d_h, :s]  # the samples' h_n
+        self.p_pair = _Pair([_with_ones(h0, up + 1, c) for _ in range(2)], self.p_act)
         self.qy = new(2, uq, c)
-        self.q_buf = [_with_ones(h0, 2, uq + 1, c) for _ in range(2)]
+        self.qy_2d = self.qy.view(-1, c)
+        self.q_pair = _Pair([_with_ones(h0, 2, uq + 1, c) for _ in range(2)], self.act)
+        self._actions: Tensor | None = None  # the actions tensor whose step views are cached
+        self._a_views: list[Tensor] = []
         self.disc = torch.tensor([gamma**j for j in range(n)], dtype=h0.dtype, device=h0.device)
         self.g = new(c)
         self.ret_pi = new(p)
@@ -624,7 +678,7 @@ class _FusedEvaluator:
             self.xr[:d_h, 0] = h0[:, None]
             self.xr[d_h] = 1.0
             self.d_buf = [_with_ones(h0, u + 1, p) for _ in range(2)]
-            self.pr_buf = [_with_ones(h0, up + 1, p) for _ in range(2)]
+            self.pr_pair = _Pair([_with_ones(h0, up + 1, p) for _ in range(2)], self.p_act)
         # Single-step dynamics (§10): k = H calls of D per skill; the k - 1 after the merged
         # D/R step use D's rows of the composed first layer and D's hidden layers only.
         self.k = heads.steps_per_skill
@@ -658,17 +712,16 @@ class _FusedEvaluator:
         torch.matmul(w, r, out=scratch)  # w r^T
         torch.addcmul(b, y, scratch, out=out).tanh_()
 
-    def _pi_sample(self, x: Tensor, bufs: list[Tensor], out: Tensor, gen: torch.Generator) -> None:
+    def _pi_sample(self, x: Tensor, pair: _Pair, out: Tensor, gen: torch.Generator) -> None:
         """out [Z, M] = a ~ pi(.|h) by rsample, for x = [h; 1] [d_h+1, M] (noise [M, Z])."""
-        act = self.p_act
-        cur, nxt = bufs
-        torch.mm(self.w_pi[0], x, out=cur[:-1])
-        _act_(act, cur[:-1], nxt[:-1])
+        cur, nxt = 0, 1
+        torch.mm(self.w_pi[0], x, out=pair.head[cur])
+        pair.act[cur]()
         for w in self.w_pi[1:-1]:
-            torch.mm(w, cur, out=nxt[:-1])
-            _act_(act, nxt[:-1], cur[:-1])
+            torch.mm(w, pair.full[cur], out=pair.head[nxt])
+            pair.act[nxt]()
             cur, nxt = nxt, cur
-        dist = self.head(torch.mm(self.w_pi[-1], cur).T)  # TanhNormal [M, Z]
+        dist = self.head(torch.mm(self.w_pi[-1], pair.full[cur]).T)  # TanhNormal [M, Z]
         eps = standard_normal(tuple(dist.loc.shape), gen, x)
         torch.addcmul(dist.loc.T, dist.scale.T, eps.T, out=out).tanh_()
 
@@ -692,7 +745,7 @@ class _FusedEvaluator:
         d_hid = [w[0] for w in self.w_hid]
         for j in range(n):
             x = xr[:, j]  # [h_j; 1; a_j]  [d_h+1+Z, P]
-            self._pi_sample(x[: d_h + 1], self.pr_buf, x[d_h + 1 :], generator)
+            self._pi_sample(x[: d_h + 1], self.pr_pair, x[d_h + 1 :], generator)
             a = self._mlp_chain(x, self.w1[:u], d_hid, self.d_buf)
             if self.k > 1:  # single-step dynamics: k - 1 more calls of D with the same a_j
                 xd = self.xd
@@ -722,28 +775,34 @@ class _FusedEvaluator:
 
     def _steps(self, actions: Tensor) -> None:
         """The S samples through n steps: r_j -> rw[j], h_n -> t[:d_h, :S]."""
-        act, tmp, s = self.act, self.tmp, self.s
-        nxt, cur = self.st
-        self.x0[1:] = actions[0, :, :s]
-        d_prev = cur.d  # D's last hidden activations (+ ones) of the previous step
+        st, act_all, act_d, tmp = self.st, self.st_act, self.st_act_d, self.tmp
+        if actions is not self._actions:  # the per-step views, made once per actions tensor
+            self._actions = actions
+            self._a_views = [actions[j, :, : self.s] for j in range(self.n)]
+        a_views = self._a_views
+        ci, ni = 1, 0  # the stacks holding the current / next layer's activations
+        self.x0[1:] = a_views[0]
+        d_prev = st[ci].d  # D's last hidden activations (+ ones) of the previous step
         for j in range(self.n):  # h_{j+1} = D(h_j, a_j), r_j = R(h_j, a_j)
+            layer1 = st[ni].layer1
             if j == 0:  # h_0 is shared by all candidates
-                torch.mm(self.w0, self.x0, out=nxt.layer1)
+                torch.mm(self.w0, self.x0, out=layer1)
             else:  # on [h_j; 1; z_j], h_j = D's last layer of `d_prev`, composed
-                torch.mm(self.w1z, actions[j, :, :s], out=nxt.layer1)
-                nxt.layer1.addmm_(self.w_comp, d_prev)
-            cur, nxt = nxt, cur
-            _act_(act, cur.d_act, tmp)  # D: ELU
+                torch.mm(self.w1z, a_views[j], out=layer1)
+                layer1.addmm_(self.w_comp, d_prev)
+            ci, ni = ni, ci
+            cur = st[ci]
+            act_d[ci]()  # D: ELU
             self._layer_norm_tanh(cur.r_act, *self.ln_r, cur.r_act, tmp, self.ln_r_nat)  # R
             for w in self.w_hid:  # D's and R's hidden layers, one bmm each
-                torch.bmm(w, cur.full, out=nxt.act)
-                _act_(act, nxt.act, cur.act)
-                cur, nxt = nxt, cur
-            torch.mm(self.w_last_r, cur.r, out=self.rw[j : j + 1])  # r_j
-            d_prev = cur.d
+                torch.bmm(w, st[ci].full, out=st[ni].act)
+                act_all[ni]()
+                ci, ni = ni, ci
+            torch.mm(self.w_last_r, st[ci].r, out=self.rw_rows[j])  # r_j
+            d_prev = st[ci].d
             if self.k > 1:  # single-step dynamics: the skill's other k - 1 calls of D
-                d_prev = self._d_only_steps(d_prev, actions[j, :, :s], self.k - 1)
-        torch.mm(self.w_last_d, d_prev, out=self.t[: self.d_h, :s])  # h_n
+                d_prev = self._d_only_steps(d_prev, a_views[j], self.k - 1)
+        torch.mm(self.w_last_d, d_prev, out=self.h_n_s)  # h_n
 
     def _d_only_steps(self, d_act: Tensor, z: Tensor, count: int) -> Tensor:
         """``count`` more calls of D with skill z [Z, S] from D's last hidden activations
@@ -767,16 +826,16 @@ class _FusedEvaluator:
     def _terminal(self, generator: torch.Generator) -> Tensor:
         """a_n ~ pi(.|h_n) (one [C, Z] noise draw, as the plain path's rsample), then
         min_i Q_i(h_n, a_n): [C]."""
-        d_h, ta = self.d_h, self.ta
-        self._pi_sample(self.t, self.p_buf, ta[d_h + 1 :], generator)  # a_n
-        torch.mm(self.w1q, ta, out=self.qy.view(-1, ta.shape[1]))
-        cur, nxt = self.q_buf
-        self._layer_norm_tanh(self.qy, *self.ln_q, cur[:, :-1], nxt[:, :-1], self.ln_q_nat)
+        pair = self.q_pair
+        self._pi_sample(self.t, self.p_pair, self.a_n, generator)  # a_n
+        torch.mm(self.w1q, self.ta, out=self.qy_2d)
+        self._layer_norm_tanh(self.qy, *self.ln_q, pair.head[0], pair.head[1], self.ln_q_nat)
+        cur, nxt = 0, 1
         for w in self.w_hid_q[:-1]:
-            torch.bmm(w, cur, out=nxt[:, :-1])
-            _act_(self.act, nxt[:, :-1], cur[:, :-1])
+            torch.bmm(w, pair.full[cur], out=pair.head[nxt])
+            pair.act[nxt]()
             cur, nxt = nxt, cur
-        q = torch.bmm(self.w_hid_q[-1], cur)  # [2, 1, C]
+        q = torch.bmm(self.w_hid_q[-1], pair.full[cur])  # [2, 1, C]
         return torch.minimum(q[0, 0], q[1, 0])
 
     def returns(self, actions: Tensor, generator: torch.Generator) -> Tensor:
