@@ -1,4 +1,4 @@
-"""The native element-wise kernels (engine/native.py, engine/_native.c): values against PyTorch
+"""The native element-wise kernels (engine/native.py, engine/_native.c): ELU against float64
 over the whole float range, strided views, the LayerNorm + tanh kernel, the ELU gradient, the
 thread rule, and the build: cached, switched off, no compiler, a failing compiler, a failed
 self-check -- each of which must leave the same functions working through PyTorch."""
@@ -61,13 +61,11 @@ def _assert_ulps(got: torch.Tensor, ref64: torch.Tensor, ulps: float) -> None:
 
 
 @needs_native
-def test_elu_and_tanh_match_float64_over_the_float_range(one_thread):
+def test_elu_matches_float64_over_the_float_range(one_thread):
     x = _special()
     got = native.elu_(x.clone())
     ref = torch.where(x.double() > 0, x.double(), torch.expm1(x.double()))
     _assert_ulps(got, ref, 2.0)
-    got = native.tanh_(x.clone())
-    _assert_ulps(got, torch.tanh(x.double()), 2.0)
     # every odd-size tail of the 16-wide loop
     for n in range(1, 40):
         y = torch.randn(n) * 3
@@ -80,8 +78,6 @@ def test_non_finite_values(one_thread):
     elu = native.elu_(x.clone())
     assert elu[0] == float("inf") and elu[1] == -1.0 and elu[2].isnan()
     assert elu[3] == -1.0 and elu[4] == 1e38
-    th = native.tanh_(x.clone())
-    assert th[0] == 1.0 and th[1] == -1.0 and th[2].isnan() and th[3] == -1.0 and th[4] == 1.0
 
 
 @needs_native
@@ -124,6 +120,11 @@ def test_ln_tanh_matches_layer_norm(one_thread, e, u, m):
     same = y.clone()  # out may be y
     native.ln_tanh_(same, w, b, u * eps, same)
     assert torch.equal(same, out)
+    # saturated: |pre-tanh| up to ~50 (LayerNorm rounding x 8 as well), never beyond +-1
+    big = torch.empty_like(y)
+    native.ln_tanh_(y, w * 8, b * 10, u * eps, big)
+    ref_big = _ln_tanh_reference(y, weight * 8, bias * 10, eps)
+    assert torch.allclose(big.double(), ref_big, atol=1e-5) and bool((big.abs() <= 1).all())
     if e == 1:  # 2-D [u, M] with [u] parameters: the same
         out2 = torch.empty(u, m)
         native.ln_tanh_(y[0], w[0], b[0], u * eps, out2)

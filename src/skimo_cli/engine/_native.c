@@ -88,18 +88,30 @@ static inline __m512 elu_512(__m512 x) {
     return _mm512_max_ps(expm1_512(_mm512_min_ps(x, _mm512_setzero_ps())), x);
 }
 
+/* tanh(t) = t P(t^2) / Q(t^2) on |t| <= 9 (t clamped there: tanh(9) is 1 to float precision),
+ * P and Q of degree 4, fitted here (Loeb / Lawson iterations on the relative error, float64;
+ * max relative error 3e-7 evaluated in float32); the division is a reciprocal estimate and one
+ * Newton step; the result is clamped to [-1, 1]. Odd by construction; NaN passes through the
+ * clamps (constants first). */
 static inline __m512 tanh_512(__m512 t) {
     const __m512 two = _mm512_set1_ps(2.0f);
-    __m512 a = _mm512_min_ps(_mm512_set1_ps(20.0f), _mm512_abs_ps(t));
-    __m512 e = expm1_512(_mm512_add_ps(a, a));
-    __m512 d = _mm512_add_ps(e, two);
-    __m512 inv = _mm512_rcp14_ps(d);
-    inv = _mm512_mul_ps(inv, _mm512_fnmadd_ps(d, inv, two)); /* Newton: inv (2 - d inv) */
-    __m512 y = _mm512_mul_ps(e, inv);
-    /* sign of t back onto y (y >= 0) */
-    return _mm512_castsi512_ps(_mm512_or_si512(
-        _mm512_castps_si512(y),
-        _mm512_and_si512(_mm512_castps_si512(t), _mm512_set1_epi32((int)0x80000000u))));
+    __m512 x = _mm512_max_ps(_mm512_set1_ps(-9.0f), _mm512_min_ps(_mm512_set1_ps(9.0f), t));
+    __m512 z = _mm512_mul_ps(x, x);
+    __m512 p = _mm512_set1_ps(1.3382983610199517e-08f);
+    p = _mm512_fmadd_ps(p, z, _mm512_set1_ps(2.0630275685107335e-05f));
+    p = _mm512_fmadd_ps(p, z, _mm512_set1_ps(0.0034969081170856953f));
+    p = _mm512_fmadd_ps(p, z, _mm512_set1_ps(0.13382147252559662f));
+    p = _mm512_fmadd_ps(p, z, _mm512_set1_ps(1.0f));
+    __m512 q = _mm512_set1_ps(7.788374887240934e-07f);
+    q = _mm512_fmadd_ps(q, z, _mm512_set1_ps(0.00032877709600143135f));
+    q = _mm512_fmadd_ps(q, z, _mm512_set1_ps(0.025882037356495857f));
+    q = _mm512_fmadd_ps(q, z, _mm512_set1_ps(0.4671546518802643f));
+    q = _mm512_fmadd_ps(q, z, _mm512_set1_ps(1.0f));
+    __m512 inv = _mm512_rcp14_ps(q);
+    inv = _mm512_mul_ps(inv, _mm512_fnmadd_ps(q, inv, two)); /* Newton: inv (2 - q inv) */
+    __m512 y = _mm512_mul_ps(_mm512_mul_ps(x, p), inv);
+    /* the fit's error may put |y| a rounding above 1 near the clamp: keep |tanh| <= 1 */
+    return _mm512_max_ps(_mm512_set1_ps(-1.0f), _mm512_min_ps(_mm512_set1_ps(1.0f), y));
 }
 
 static inline __mmask16 tail_mask(long left) {
@@ -124,24 +136,6 @@ void skimo_elu(float *x, long n0, long s0, long n1, long s1, long m) {
                 float e = expm1_f(v < 0.0f ? v : 0.0f);
                 p[j] = v > 0.0f ? v : e;
             }
-#endif
-        }
-    }
-}
-
-/* In place tanh of x[i0, i1, j] (layout as skimo_elu). */
-void skimo_tanh(float *x, long n0, long s0, long n1, long s1, long m) {
-    for (long i0 = 0; i0 < n0; i0++) {
-        for (long i1 = 0; i1 < n1; i1++) {
-            float *p = x + i0 * s0 + i1 * s1;
-#ifdef __AVX512F__
-            for (long j = 0; j < m; j += 16) {
-                __mmask16 mk = tail_mask(m - j);
-                _mm512_mask_storeu_ps(p + j, mk, tanh_512(_mm512_maskz_loadu_ps(mk, p + j)));
-            }
-#else
-#pragma omp simd
-            for (long j = 0; j < m; j++) p[j] = tanh_f(p[j]);
 #endif
         }
     }

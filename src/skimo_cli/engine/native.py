@@ -107,9 +107,7 @@ _ARGS_ND = [ctypes.c_void_p] + [ctypes.c_long] * 5
 
 def _bind(lib: ctypes.CDLL) -> None:
     lib.skimo_native_version.restype = ctypes.c_int
-    for name in ("skimo_elu", "skimo_tanh"):
-        fn = getattr(lib, name)
-        fn.argtypes, fn.restype = _ARGS_ND, None
+    lib.skimo_elu.argtypes, lib.skimo_elu.restype = _ARGS_ND, None
     lib.skimo_ln_tanh.argtypes = (
         [ctypes.c_void_p] + [ctypes.c_long] * 5 + [ctypes.c_void_p] * 2 + [ctypes.c_float]
     ) + [ctypes.c_void_p, ctypes.c_long, ctypes.c_long]
@@ -128,11 +126,13 @@ def _self_check(lib: ctypes.CDLL) -> str | None:
     lib.skimo_elu(got.data_ptr(), 1, 0, 1, 0, got.numel())
     if not torch.allclose(got, ref_elu, rtol=2e-6, atol=1e-7):
         return f"ELU differs from PyTorch by {float((got - ref_elu).abs().max()):.3g}"
-    got = x.clone()
-    lib.skimo_tanh(got.data_ptr(), 1, 0, 1, 0, got.numel())
-    ref = torch.tanh(x)
-    if not torch.allclose(got, ref, rtol=2e-6, atol=1e-7):
-        return f"tanh differs from PyTorch by {float((got - ref).abs().max()):.3g}"
+    y = torch.linspace(-1.0, 1.0, 64).reshape(2, 32)  # LayerNorm + tanh on 2 features
+    w, b, out = torch.full((2,), 8.0), torch.tensor([0.5, -30.0]), torch.empty(2, 32)
+    lib.skimo_ln_tanh(y.data_ptr(), 1, 0, 2, 32, 32, w.data_ptr(), b.data_ptr(), 0.0,
+                      out.data_ptr(), 0, 32)  # fmt: skip
+    ref = torch.tanh(y * w[:, None] / y.square().sum(0).sqrt() + b[:, None])
+    if not torch.allclose(out, ref, rtol=2e-6, atol=4e-7):
+        return f"LayerNorm + tanh differs from PyTorch by {float((out - ref).abs().max()):.3g}"
     return None
 
 
@@ -288,15 +288,6 @@ def bind_elu_(x: Tensor, scratch: Tensor | None = None) -> Callable[[], None]:
     call = partial(lib.skimo_elu, x.data_ptr(), *lay)
     call.keep = x  # type: ignore[attr-defined]  # the pointer's owner stays alive
     return call
-
-
-def tanh_(x: Tensor) -> Tensor:
-    """tanh in place."""
-    lib, lay = library(), _layout(x)
-    if lib is None or lay is None or not _serial(x.numel()):
-        return x.tanh_()
-    lib.skimo_tanh(x.data_ptr(), *lay)
-    return x
 
 
 def _torch_ln_tanh(y: Tensor, w: Tensor, b: Tensor, eps: float, out: Tensor) -> None:

@@ -525,6 +525,9 @@ def _with_ones(like: Tensor, *shape: int) -> Tensor:
     return buf
 
 
+_COL_ALIGN = 16  # the terminal's column count is padded to a multiple of this
+
+
 class _Packed:
     """The fused evaluator's packed weights: copies of the SkiMo modules' parameters
     (feature-major [out, in + 1] = [W^T | b]; see :class:`_FusedEvaluator`). They depend on
@@ -627,6 +630,9 @@ class _FusedEvaluator:
     ) -> None:
         self.n, self.s, self.p, self.gamma_n = n, s, p, gamma**n
         c = s + p
+        # The terminal's C columns padded to a multiple of 16 (zero columns, never read back):
+        # MKL ran these matmuls ~10 % faster on 544 columns than on 537 (Maze).
+        self.c, cp = c, -(-c // _COL_ALIGN) * _COL_ALIGN
         d_h = h0.shape[0]
         pol = heads.policy
         self.act, self.p_act, self.head = heads.activation, pol.mlp.activation, pol.head
@@ -645,7 +651,7 @@ class _FusedEvaluator:
         self.w0 = torch.cat([(pk.w1[:, : d_h + 1] @ hrow)[:, None], pk.w1z], 1)  # on [1; z_0]
         # LayerNorm affine for the PyTorch path (see _layer_norm_tanh): b expanded over columns.
         self.ln_r = (pk.ln_r_w, pk.ln_r_b[:, None].expand(u, s).contiguous(), pk.ln_eps_r)
-        self.ln_q = (pk.ln_q_w, pk.ln_q_b[:, :, None].expand(2, uq, c).contiguous(), pk.ln_eps_q)
+        self.ln_q = (pk.ln_q_w, pk.ln_q_b[:, :, None].expand(2, uq, cp).contiguous(), pk.ln_eps_q)
 
         # -- buffers -----------------------------------------------------------------------------
         new = h0.new_empty
@@ -659,15 +665,15 @@ class _FusedEvaluator:
         self.st_act_d = [_bound_act(self.act, st.d_act, self.tmp) for st in self.st]
         self.rw = new(n, s)  # r_j of the samples
         self.rw_rows = list(self.rw.split(1))  # [1, S] each
-        self.ta = new(d_h + 1 + z, c)  # [h_n; 1; a_n] of every candidate
+        self.ta = h0.new_zeros(d_h + 1 + z, cp)  # [h_n; 1; a_n] of every candidate (+ padding)
         self.ta[d_h] = 1.0
         self.t = self.ta[: d_h + 1]  # [h_n; 1]
         self.a_n = self.ta[d_h + 1 :]  # [Z, C]
         self.h_n_s = self.t[:d_h, :s]  # the samples' h_n
-        self.p_pair = _Pair([_with_ones(h0, up + 1, c) for _ in range(2)], self.p_act)
-        self.qy = new(2, uq, c)
-        self.qy_2d = self.qy.view(-1, c)
-        self.q_pair = _Pair([_with_ones(h0, 2, uq + 1, c) for _ in range(2)], self.act)
+        self.p_pair = _Pair([_with_ones(h0, up + 1, cp) for _ in range(2)], self.p_act)
+        self.qy = new(2, uq, cp)
+        self.qy_2d = self.qy.view(-1, cp)
+        self.q_pair = _Pair([_with_ones(h0, 2, uq + 1, cp) for _ in range(2)], self.act)
         self._actions: Tensor | None = None  # the actions tensor whose step views are cached
         self._a_views: list[Tensor] = []
         self.disc = torch.tensor([gamma**j for j in range(n)], dtype=h0.dtype, device=h0.device)
@@ -712,8 +718,11 @@ class _FusedEvaluator:
         torch.matmul(w, r, out=scratch)  # w r^T
         torch.addcmul(b, y, scratch, out=out).tanh_()
 
-    def _pi_sample(self, x: Tensor, pair: _Pair, out: Tensor, gen: torch.Generator) -> None:
-        """out [Z, M] = a ~ pi(.|h) by rsample, for x = [h; 1] [d_h+1, M] (noise [M, Z])."""
+    def _pi_sample(
+        self, x: Tensor, pair: _Pair, out: Tensor, gen: torch.Generator, m: int | None = None
+    ) -> None:
+        """out [Z, M] = a ~ pi(.|h) by rsample, for x = [h; 1] [d_h+1, M] (noise [M, Z]); with
+        ``m``, only the first m columns are sampled (one [m, Z] draw) and written."""
         cur, nxt = 0, 1
         torch.mm(self.w_pi[0], x, out=pair.head[cur])
         pair.act[cur]()
@@ -722,8 +731,11 @@ class _FusedEvaluator:
             pair.act[nxt]()
             cur, nxt = nxt, cur
         dist = self.head(torch.mm(self.w_pi[-1], pair.full[cur]).T)  # TanhNormal [M, Z]
-        eps = standard_normal(tuple(dist.loc.shape), gen, x)
-        torch.addcmul(dist.loc.T, dist.scale.T, eps.T, out=out).tanh_()
+        loc, scale = dist.loc.T, dist.scale.T  # [Z, M]
+        if m is not None:
+            loc, scale, out = loc[:, :m], scale[:, :m], out[:, :m]
+        eps = standard_normal((loc.shape[1], loc.shape[0]), gen, x)
+        torch.addcmul(loc, scale, eps.T, out=out).tanh_()
 
     def _mlp_chain(self, x: Tensor, w1: Tensor, hid: list[Tensor], bufs: list[Tensor]) -> Tensor:
         """D's first and hidden layers on x [d_h+1+Z, M] -> their activations [u+1, M] (+ ones)."""
@@ -753,7 +765,7 @@ class _FusedEvaluator:
                 for _ in range(self.k - 1):
                     torch.mm(self.w_last_d, a, out=xd[:d_h])
                     a = self._mlp_chain(xd, self.w1[:u], d_hid, self.d_buf)
-            h_next = xr[:d_h, j + 1] if j < n - 1 else self.t[:d_h, self.s :]
+            h_next = xr[:d_h, j + 1] if j < n - 1 else self.t[:d_h, self.s : self.c]
             torch.mm(self.w_last_d, a, out=h_next)
         # R(h_j, a_j) of all n*P pairs at once (the layout of the S-sample R chain, wider).
         x_all = xr.view(xr.shape[0], n * p)
@@ -827,7 +839,7 @@ class _FusedEvaluator:
         """a_n ~ pi(.|h_n) (one [C, Z] noise draw, as the plain path's rsample), then
         min_i Q_i(h_n, a_n): [C]."""
         pair = self.q_pair
-        self._pi_sample(self.t, self.p_pair, self.a_n, generator)  # a_n
+        self._pi_sample(self.t, self.p_pair, self.a_n, generator, self.c)  # a_n
         torch.mm(self.w1q, self.ta, out=self.qy_2d)
         self._layer_norm_tanh(self.qy, *self.ln_q, pair.head[0], pair.head[1], self.ln_q_nat)
         cur, nxt = 0, 1
@@ -835,8 +847,8 @@ class _FusedEvaluator:
             torch.bmm(w, pair.full[cur], out=pair.head[nxt])
             pair.act[nxt]()
             cur, nxt = nxt, cur
-        q = torch.bmm(self.w_hid_q[-1], pair.full[cur])  # [2, 1, C]
-        return torch.minimum(q[0, 0], q[1, 0])
+        q = torch.bmm(self.w_hid_q[-1], pair.full[cur])  # [2, 1, C + padding]
+        return torch.minimum(q[0, 0, : self.c], q[1, 0, : self.c])
 
     def returns(self, actions: Tensor, generator: torch.Generator) -> Tensor:
         """actions [n, Z, C] -> G [C] (§4.4b); the policy columns' h_n and sum_j gamma^j r_j
