@@ -154,8 +154,8 @@ def test_elu_gradient_and_forward_match_autograd(one_thread):
 def test_single_thread_kernels_leave_big_tensors_to_torch_threads():
     before = torch.get_num_threads()
     try:
-        big = torch.randn(native.PARALLEL_GRAIN)
-        small = torch.randn(native.PARALLEL_GRAIN - 1)
+        big = torch.randn(2 * native.SERIAL_ELEMS_PER_THREAD)
+        small = torch.randn(2 * native.SERIAL_ELEMS_PER_THREAD - 1)
         torch.set_num_threads(2)
         assert not native.try_elu_out(big, big.clone())
         assert native.try_elu_out(small, small.clone())

@@ -238,16 +238,18 @@ def elu_(x: Tensor, scratch: Tensor | None = None) -> Tensor:
     return x
 
 
-# PyTorch splits an element-wise op over its intra-op threads from this many elements (ATen's
-# GRAIN_SIZE); the native kernels are single-threaded, so with more than one torch thread they
-# take only smaller tensors (measured: Maze pre-training on 2 threads was 10-15 % slower with
-# native ELU on its 256 k-element chunks, 5 % faster on 1 thread).
-PARALLEL_GRAIN = 32768
+# The native kernels are single-threaded. With several torch threads, PyTorch splits an
+# element-wise op over them, which pays off once each thread gets a large share. Measured on 2
+# threads: Maze pre-training, whose fused chunks are 196-261 k elements, ran 5-15 % slower
+# with native ELU on them, while a Maze plan (64-139 k-element activations) ran 10 % faster
+# (60 against 66 ms per plan). Hence native below 96 k elements per torch thread.
+SERIAL_ELEMS_PER_THREAD = 3 << 15
 
 
 def _serial(numel: int) -> bool:
-    """Whether a single-threaded kernel over ``numel`` elements loses nothing to PyTorch."""
-    return numel < PARALLEL_GRAIN or torch.get_num_threads() == 1
+    """Whether the single-threaded kernel should take an op over ``numel`` elements."""
+    threads = torch.get_num_threads()
+    return threads == 1 or numel < SERIAL_ELEMS_PER_THREAD * threads
 
 
 def _flat(x: Tensor) -> bool:
