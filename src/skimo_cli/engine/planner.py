@@ -683,7 +683,7 @@ class _FusedEvaluator:
             self.xr = new(d_h + 1 + z, n, p)
             self.xr[:d_h, 0] = h0[:, None]
             self.xr[d_h] = 1.0
-            self.d_buf = [_with_ones(h0, u + 1, p) for _ in range(2)]
+            self.d_pair = _Pair([_with_ones(h0, u + 1, p) for _ in range(2)], self.act)
             self.pr_pair = _Pair([_with_ones(h0, up + 1, p) for _ in range(2)], self.p_act)
         # Single-step dynamics (§10): k = H calls of D per skill; the k - 1 after the merged
         # D/R step use D's rows of the composed first layer and D's hidden layers only.
@@ -737,17 +737,16 @@ class _FusedEvaluator:
         eps = standard_normal((loc.shape[1], loc.shape[0]), gen, x)
         torch.addcmul(loc, scale, eps.T, out=out).tanh_()
 
-    def _mlp_chain(self, x: Tensor, w1: Tensor, hid: list[Tensor], bufs: list[Tensor]) -> Tensor:
+    def _mlp_chain(self, x: Tensor, w1: Tensor, hid: list[Tensor], pair: _Pair) -> Tensor:
         """D's first and hidden layers on x [d_h+1+Z, M] -> their activations [u+1, M] (+ ones)."""
-        act = self.act
-        cur, nxt = bufs
-        torch.mm(w1, x, out=cur[:-1])
-        _act_(act, cur[:-1], nxt[:-1])
+        cur, nxt = 0, 1
+        torch.mm(w1, x, out=pair.head[cur])
+        pair.act[cur]()
         for w in hid:
-            torch.mm(w, cur, out=nxt[:-1])
-            _act_(act, nxt[:-1], cur[:-1])
+            torch.mm(w, pair.full[cur], out=pair.head[nxt])
+            pair.act[nxt]()
             cur, nxt = nxt, cur
-        return cur
+        return pair.full[cur]
 
     def policy_rollouts(self, generator: torch.Generator) -> Tensor:
         """-> the N_pi skill sequences [n, Z, N_pi] (step 2): a_j ~ pi(.|h_j) (one [N_pi, Z]
@@ -758,13 +757,13 @@ class _FusedEvaluator:
         for j in range(n):
             x = xr[:, j]  # [h_j; 1; a_j]  [d_h+1+Z, P]
             self._pi_sample(x[: d_h + 1], self.pr_pair, x[d_h + 1 :], generator)
-            a = self._mlp_chain(x, self.w1[:u], d_hid, self.d_buf)
+            a = self._mlp_chain(x, self.w1[:u], d_hid, self.d_pair)
             if self.k > 1:  # single-step dynamics: k - 1 more calls of D with the same a_j
                 xd = self.xd
                 xd[d_h + 1 :] = x[d_h + 1 :]
                 for _ in range(self.k - 1):
                     torch.mm(self.w_last_d, a, out=xd[:d_h])
-                    a = self._mlp_chain(xd, self.w1[:u], d_hid, self.d_buf)
+                    a = self._mlp_chain(xd, self.w1[:u], d_hid, self.d_pair)
             h_next = xr[:d_h, j + 1] if j < n - 1 else self.t[:d_h, self.s : self.c]
             torch.mm(self.w_last_d, a, out=h_next)
         # R(h_j, a_j) of all n*P pairs at once (the layout of the S-sample R chain, wider).
