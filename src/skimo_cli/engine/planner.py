@@ -467,7 +467,7 @@ def _act_(name: str, x: Tensor, tmp: Tensor) -> None:
         x.tanh_()
 
 
-def _bound_act(name: str, x: Tensor, tmp: Tensor) -> Callable[[], None]:
+def _bound_act(name: str, x: Tensor, tmp: Tensor) -> Callable[[], object]:
     """:func:`_act_` of the fixed view x (scratch tmp), resolved once (hot loops)."""
     if name == "elu":
         return native.bind_elu_(x, tmp)
@@ -636,8 +636,8 @@ class _FusedEvaluator:
         d_h = h0.shape[0]
         pol = heads.policy
         self.act, self.p_act, self.head = heads.activation, pol.mlp.activation, pol.head
-        u, uq = heads.dynamics.layers[0].out_dim, heads.critic.hidden_dim
-        up = pol.mlp.layers[0].out_dim
+        d_lin, _, _, p_lin = heads.linears()
+        u, uq, up = d_lin[0].out_dim, int(heads.critic.hidden_dim), p_lin[0].out_dim
         z = heads.dynamics.in_dim - d_h
         self.d_h, self.z_dim, self.u = d_h, z, u
 
