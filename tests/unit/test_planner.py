@@ -339,17 +339,18 @@ def test_packed_weights_follow_parameter_updates():
     h0 = model.encode(torch.tensor([5.0, 5.0, 0.0, 0.0])).detach()
     fns = P.PlannerModel.from_model(model, model.prior)
     a = _plan_all(fns, h0, preset.cem, seed=1)
-    packed = fns.fused.cache["packed"][1]
+    packed = fns.fused.cache["packed"][2]
     _assert_same_plan(_plan_all(fns, h0, preset.cem, seed=1), a)
-    assert fns.fused.cache["packed"][1] is packed  # unchanged parameters: reused
+    assert fns.fused.cache["packed"][2] is packed  # unchanged parameters: reused
 
     original = {k: v.clone() for k, v in model.state_dict().items()}
-    opt = torch.optim.SGD(model.parameters(), lr=0.05)
+    # the learners' optimiser: fused Adam updates in place *without* bumping version counters
+    opt = torch.optim.Adam(model.parameters(), lr=0.05, fused=True)
     loss = sum((prm * torch.randn(prm.shape, generator=gen(3))).sum() for prm in model.parameters())
     loss.backward()
-    opt.step()  # in place, under no_grad: bumps every parameter's version counter
+    opt.step()
     b = _plan_all(fns, h0, preset.cem, seed=1)
-    assert fns.fused.cache["packed"][1] is not packed
+    assert fns.fused.cache["packed"][2] is not packed
     _assert_same_plan(
         b, _plan_all(P.PlannerModel.from_model(model, model.prior), h0, preset.cem, 1)
     )

@@ -169,7 +169,7 @@ class SkiMoHeads:
     policy: SkillPrior
     activation: str
     steps_per_skill: int = 1
-    # the fused evaluator's packed weights, keyed by the parameters' versions (see _packed)
+    # the fused evaluator's packed weights and the parameter values they were made from (_packed)
     cache: dict = field(default_factory=dict, compare=False, repr=False)
 
     def linears(
@@ -532,7 +532,7 @@ class _Packed:
     """The fused evaluator's packed weights: copies of the SkiMo modules' parameters
     (feature-major [out, in + 1] = [W^T | b]; see :class:`_FusedEvaluator`). They depend on
     the parameters only, so :func:`_packed` keeps one set per :class:`SkiMoHeads` and rebuilds
-    it when any parameter changed (an optimiser step or a load bumps its version counter)."""
+    it when any parameter's value changed."""
 
     def __init__(self, heads: SkiMoHeads, d_h: int) -> None:
         rew, cri = heads.reward, heads.critic
@@ -579,17 +579,23 @@ class _Packed:
 
 
 def _packed(heads: SkiMoHeads, d_h: int) -> _Packed:
-    """The packed weights of ``heads``, rebuilt only when a parameter changed (its storage or
-    its version counter, which every in-place update through PyTorch bumps)."""
+    """The packed weights of ``heads``, rebuilt only when a parameter's value changed.
+
+    The check compares all parameters, flattened into one vector, with a copy taken when the
+    weights were packed (one concatenation and one comparison, ~0.1 ms at Maze sizes against
+    ~1.5 ms of packing). Version counters would be cheaper but are not reliable: the fused Adam
+    step (``torch.optim.Adam(fused=True)``, what the learners use) updates the parameters
+    without bumping them."""
     mods = (heads.dynamics, heads.reward, heads.critic, heads.policy)
-    params = [prm for m in mods for prm in m.parameters()]
-    key = (d_h, tuple((prm.data_ptr(), prm._version, prm.dtype) for prm in params))
+    params = [prm.detach() for m in mods for prm in m.parameters()]
+    key = (d_h, tuple((prm.shape, prm.dtype, prm.device) for prm in params))
+    flat = torch.cat([prm.reshape(-1) for prm in params])
     hit = heads.cache.get("packed")
-    if hit is not None and hit[0] == key:
-        return hit[1]
+    if hit is not None and hit[0] == key and torch.equal(hit[1], flat):
+        return hit[2]
     with torch.no_grad():
         pk = _Packed(heads, d_h)
-    heads.cache["packed"] = (key, pk)
+    heads.cache["packed"] = (key, flat, pk)
     return pk
 
 
