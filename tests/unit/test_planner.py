@@ -339,9 +339,9 @@ def test_packed_weights_follow_parameter_updates():
     h0 = model.encode(torch.tensor([5.0, 5.0, 0.0, 0.0])).detach()
     fns = P.PlannerModel.from_model(model, model.prior)
     a = _plan_all(fns, h0, preset.cem, seed=1)
-    packed = fns.fused.cache["packed"][2]
+    packed = fns.fused.cache["packed"]["packed"]
     _assert_same_plan(_plan_all(fns, h0, preset.cem, seed=1), a)
-    assert fns.fused.cache["packed"][2] is packed  # unchanged parameters: reused
+    assert fns.fused.cache["packed"]["packed"] is packed  # unchanged parameters: reused
 
     original = {k: v.clone() for k, v in model.state_dict().items()}
     # the learners' optimiser: fused Adam updates in place *without* bumping version counters
@@ -350,7 +350,7 @@ def test_packed_weights_follow_parameter_updates():
     loss.backward()
     opt.step()
     b = _plan_all(fns, h0, preset.cem, seed=1)
-    assert fns.fused.cache["packed"][2] is not packed
+    assert fns.fused.cache["packed"]["packed"] is not packed
     _assert_same_plan(
         b, _plan_all(P.PlannerModel.from_model(model, model.prior), h0, preset.cem, 1)
     )

@@ -581,21 +581,26 @@ class _Packed:
 def _packed(heads: SkiMoHeads, d_h: int) -> _Packed:
     """The packed weights of ``heads``, rebuilt only when a parameter's value changed.
 
-    The check compares all parameters, flattened into one vector, with a copy taken when the
-    weights were packed (one concatenation and one comparison, ~0.1 ms at Maze sizes against
-    ~1.5 ms of packing). Version counters would be cheaper but are not reliable: the fused Adam
-    step (``torch.optim.Adam(fused=True)``, what the learners use) updates the parameters
+    The check copies all parameters into one flat buffer and compares it with the copy taken
+    when the weights were packed (~0.45 ms at Maze sizes against ~1.9 ms of packing). Version
+    counters would be cheaper but are not reliable: the fused Adam step
+    (``torch.optim.Adam(fused=True)``, what the learners use) updates the parameters in place
     without bumping them."""
     mods = (heads.dynamics, heads.reward, heads.critic, heads.policy)
-    params = [prm.detach() for m in mods for prm in m.parameters()]
-    key = (d_h, tuple((prm.shape, prm.dtype, prm.device) for prm in params))
-    flat = torch.cat([prm.reshape(-1) for prm in params])
+    params = [prm for m in mods for prm in m.parameters()]
+    key = (d_h, tuple((prm.data_ptr(), prm.shape, prm.dtype) for prm in params))
     hit = heads.cache.get("packed")
-    if hit is not None and hit[0] == key and torch.equal(hit[1], flat):
-        return hit[2]
+    if hit is not None and hit["key"] == key:
+        torch.cat(hit["views"], out=hit["now"])
+        if torch.equal(hit["now"], hit["snap"]):
+            return hit["packed"]
     with torch.no_grad():
         pk = _Packed(heads, d_h)
-    heads.cache["packed"] = (key, flat, pk)
+    views = [prm.detach().view(-1) for prm in params]  # live storage, flat
+    snap = torch.cat(views)
+    heads.cache["packed"] = {
+        "key": key, "views": views, "snap": snap, "now": torch.empty_like(snap), "packed": pk,
+    }  # fmt: skip
     return pk
 
 
