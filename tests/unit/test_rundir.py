@@ -25,6 +25,9 @@ def test_run_dir_contents(tmp_path):
     assert manifest["argv"] == ["skimo", "pretrain"] and manifest["overlays"] == ["debug"]
     assert manifest["versions"]["torch"] and manifest["versions"]["skimo"]
     assert "git" in manifest
+    from skimo_cli.engine import native
+
+    assert manifest["host"]["native_kernels"] == native.status()  # on, or off and why
     # the config rebuilds the identical preset
     assert preset_from_dict(yaml.safe_load((run / CONFIG).read_text())) == preset
     # same second -> a new, suffixed directory
