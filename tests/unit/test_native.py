@@ -230,3 +230,32 @@ def test_failed_self_check_disables(fresh_native, monkeypatch):
 @needs_native
 def test_source_ships_with_the_package():
     assert native.SOURCE.is_file() and native.SOURCE.parent == Path(native.__file__).parent
+
+
+@needs_native
+def test_portable_build_matches_torch(tmp_path):
+    """The C fallback loops (CPUs without AVX-512): built without -march=native, so this
+    machine runs them too; same checks as the AVX-512 path at a looser tolerance."""
+    import ctypes
+
+    cc = native._compiler()
+    out = tmp_path / "portable.so"
+    native._build(cc, native._BASE_FLAGS, out)
+    lib = ctypes.CDLL(str(out))
+    native._bind(lib)
+    assert native._self_check(lib) is None
+    x = _special()
+    got = x.clone()
+    lib.skimo_elu(got.data_ptr(), 1, 0, 1, 0, got.numel())
+    _assert_ulps(got, torch.where(x.double() > 0, x.double(), torch.expm1(x.double())), 4.0)
+    nan = torch.tensor([float("nan"), float("inf"), float("-inf")])
+    lib.skimo_elu(nan.data_ptr(), 1, 0, 1, 0, 3)
+    assert nan[0].isnan() and nan[1] == float("inf") and nan[2] == -1.0
+    g = torch.Generator().manual_seed(5)
+    y = torch.randn(1, 64, 37, generator=g)
+    y = y - y.mean(-2, keepdim=True)
+    w, b = torch.rand(1, 64, generator=g) + 0.5, torch.randn(1, 64, generator=g)
+    res, w8 = torch.empty_like(y), w * 8  # w * sqrt(u), kept alive for the call
+    lib.skimo_ln_tanh(y.data_ptr(), 1, 0, 64, 37, 37, w8.data_ptr(), b.data_ptr(),
+                      64e-5, res.data_ptr(), 0, 37)  # fmt: skip
+    assert torch.allclose(res.double(), _ln_tanh_reference(y, w, b, 1e-5), atol=2e-6)

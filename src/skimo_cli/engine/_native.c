@@ -119,27 +119,35 @@ static inline __mmask16 tail_mask(long left) {
 }
 #endif
 
+/* y[j] = ELU(x[j]) for j < m (y may be x); NaN passes through. */
+static inline void elu_row(const float *x, float *y, long m) {
+#ifdef __AVX512F__
+    for (long j = 0; j < m; j += 16) {
+        __mmask16 mk = tail_mask(m - j);
+        _mm512_mask_storeu_ps(y + j, mk, elu_512(_mm512_maskz_loadu_ps(mk, x + j)));
+    }
+#else
+#pragma omp simd
+    for (long j = 0; j < m; j++) {
+        float v = x[j];
+        float e = expm1_f(v < 0.0f ? v : 0.0f);
+        y[j] = v <= 0.0f ? e : v;
+    }
+#endif
+}
+
 /* In place ELU (alpha = 1) of x[i0, i1, j], i0 < n0, i1 < n1, j < m (strides s0, s1, 1). */
 void skimo_elu(float *x, long n0, long s0, long n1, long s1, long m) {
     for (long i0 = 0; i0 < n0; i0++) {
         for (long i1 = 0; i1 < n1; i1++) {
             float *p = x + i0 * s0 + i1 * s1;
-#ifdef __AVX512F__
-            for (long j = 0; j < m; j += 16) {
-                __mmask16 mk = tail_mask(m - j);
-                _mm512_mask_storeu_ps(p + j, mk, elu_512(_mm512_maskz_loadu_ps(mk, p + j)));
-            }
-#else
-#pragma omp simd
-            for (long j = 0; j < m; j++) {
-                float v = p[j];
-                float e = expm1_f(v < 0.0f ? v : 0.0f);
-                p[j] = v > 0.0f ? v : e;
-            }
-#endif
+            elu_row(p, p, m);
         }
     }
 }
+
+/* y = ELU(x) for n contiguous floats (y may be x). */
+void skimo_elu_out(const float *x, float *y, long n) { elu_row(x, y, n); }
 
 #define LN_BLOCK 256
 
@@ -185,23 +193,6 @@ void skimo_ln_tanh(const float *y, long ne, long sye, long u, long syu, long m, 
             }
         }
     }
-}
-
-/* y = ELU(x) for n contiguous floats (y may be x). */
-void skimo_elu_out(const float *x, float *y, long n) {
-#ifdef __AVX512F__
-    for (long j = 0; j < n; j += 16) {
-        __mmask16 mk = tail_mask(n - j);
-        _mm512_mask_storeu_ps(y + j, mk, elu_512(_mm512_maskz_loadu_ps(mk, x + j)));
-    }
-#else
-#pragma omp simd
-    for (long j = 0; j < n; j++) {
-        float v = x[j];
-        float e = expm1_f(v < 0.0f ? v : 0.0f);
-        y[j] = v > 0.0f ? v : e;
-    }
-#endif
 }
 
 /* The ELU backward from its output: dst = g * (1 + min(out, 0)) (ELU'(x) = 1 for x > 0, e^x =
