@@ -2,8 +2,9 @@
  *
  * Eager PyTorch computes ELU(x) as three passes over memory (exp, -1, clamp; F.elu's expm1
  * path is slower still) and LayerNorm + tanh of a feature-major [u, M] activation as seven.
- * These loops do each in one pass (LayerNorm: two, the second from L2), vectorised by the
- * compiler. Every kernel works on float32 with the innermost dimension contiguous; the outer
+ * These loops do each in one pass (LayerNorm: two, the second from L2): AVX-512 intrinsics
+ * when the build targets it (-march=native on such a CPU), otherwise plain loops the compiler
+ * vectorises. Every kernel works on float32 with the innermost dimension contiguous; the outer
  * dimensions take element strides, so a view of a bigger buffer can be passed as is.
  *
  * expm1 below: Cody-Waite range reduction v = k ln2 + r, |r| <= ln2/2, e^r - 1 = r + r^2 P(r)
@@ -14,10 +15,6 @@
 
 #include <stdint.h>
 #include <string.h>
-
-#define SKIMO_NATIVE_VERSION 1
-
-int skimo_native_version(void) { return SKIMO_NATIVE_VERSION; }
 
 #define LN2_HI 0.693145751953125f
 #define LN2_LO 1.428606765330187045e-06f

@@ -106,7 +106,6 @@ _ARGS_ND = [ctypes.c_void_p] + [ctypes.c_long] * 5
 
 
 def _bind(lib: ctypes.CDLL) -> None:
-    lib.skimo_native_version.restype = ctypes.c_int
     lib.skimo_elu.argtypes, lib.skimo_elu.restype = _ARGS_ND, None
     lib.skimo_ln_tanh.argtypes = (
         [ctypes.c_void_p] + [ctypes.c_long] * 5 + [ctypes.c_void_p] * 2 + [ctypes.c_float]
