@@ -585,9 +585,13 @@ def _packed(heads: SkiMoHeads, d_h: int) -> _Packed:
     when the weights were packed (~0.45 ms at Maze sizes against ~1.9 ms of packing). Version
     counters would be cheaper but are not reliable: the fused Adam step
     (``torch.optim.Adam(fused=True)``, what the learners use) updates the parameters in place
-    without bumping them."""
+    without bumping them. On an accelerator the weights are packed anew for every plan (the
+    comparison's result would be a host synchronisation)."""
     mods = (heads.dynamics, heads.reward, heads.critic, heads.policy)
     params = [prm for m in mods for prm in m.parameters()]
+    if params[0].device.type != "cpu":  # the comparison would synchronise with the device
+        with torch.no_grad():
+            return _Packed(heads, d_h)
     key = (d_h, tuple((prm.data_ptr(), prm.shape, prm.dtype) for prm in params))
     hit = heads.cache.get("packed")
     if hit is not None and hit["key"] == key:
