@@ -331,6 +331,24 @@ def test_fused_evaluator_matches_plain(name, overlays, use_native, monkeypatch):
     assert torch.allclose(a[0], b[0], atol=1e-5) and torch.allclose(a[1], b[1], atol=1e-5)
 
 
+def test_reused_evaluator_leaks_nothing_between_plans():
+    """The fused evaluator (its buffers) is kept between plans: a plan must not depend on the
+    plans before it (other h_0, other horizon) -- each equals the plan of a fresh model."""
+    preset = load_preset("maze", ["debug"])
+    model = build_model(preset)
+    h_a = model.encode(torch.tensor([5.0, 5.0, 0.0, 0.0])).detach()
+    h_b = model.encode(torch.tensor([12.0, 20.0, 1.0, -1.0])).detach()
+    fns = P.PlannerModel.from_model(model, model.prior)
+    first = _plan_all(fns, h_a, preset.cem, seed=4)
+    kept = fns.fused.cache["evaluator"][1]
+    other = _plan_all(fns, h_b, preset.cem, seed=5)
+    assert fns.fused.cache["evaluator"][1] is kept  # same sizes: reused
+    _plan_all(fns, h_b, preset.cem, seed=6, n=2)  # another horizon: a new evaluator
+    _assert_same_plan(_plan_all(fns, h_a, preset.cem, seed=4), first)
+    fresh = P.PlannerModel.from_model(model, model.prior)
+    _assert_same_plan(_plan_all(fresh, h_b, preset.cem, seed=5), other)
+
+
 def test_packed_weights_follow_parameter_updates():
     """The fused evaluator's packed weights are cached between plans; an optimiser step or a
     state-dict load must be seen by the next plan (as a fresh PlannerModel sees it)."""

@@ -319,7 +319,7 @@ def cem_plan(
     heads = getattr(model_fns, "fused", None)
     evaluator: _Evaluator
     if heads is not None:
-        evaluator = _FusedEvaluator(heads, h0, n, s, p, gamma)
+        evaluator = _FusedEvaluator.for_plan(heads, h0, n, s, p, gamma)
     else:
         evaluator = _PlainEvaluator(model_fns, h0, n, s, p, gamma)
 
@@ -656,17 +656,8 @@ class _FusedEvaluator:
         z = heads.dynamics.in_dim - d_h
         self.d_h, self.z_dim, self.u = d_h, z, u
 
-        # -- packed weights (copies of the live parameters, cached while they are unchanged) --
-        pk = _packed(heads, d_h)
-        self.w1, self.w1z, self.w_last_d, self.w_comp = pk.w1, pk.w1z, pk.w_last_d, pk.w_comp
-        self.w_hid, self.w_last_r, self.w_pi = pk.w_hid, pk.w_last_r, pk.w_pi
-        self.w1q, self.w_hid_q = pk.w1q, pk.w_hid_q
-        self.ln_r_nat, self.ln_q_nat = pk.ln_r_nat, pk.ln_q_nat
-        hrow = torch.cat([h0, h0.new_ones(1)])
-        self.w0 = torch.cat([(pk.w1[:, : d_h + 1] @ hrow)[:, None], pk.w1z], 1)  # on [1; z_0]
-        # LayerNorm affine for the PyTorch path (see _layer_norm_tanh): b expanded over columns.
-        self.ln_r = (pk.ln_r_w, pk.ln_r_b[:, None].expand(u, s).contiguous(), pk.ln_eps_r)
-        self.ln_q = (pk.ln_q_w, pk.ln_q_b[:, :, None].expand(2, uq, cp).contiguous(), pk.ln_eps_q)
+        self.uq, self.cp = uq, cp
+        self.k = heads.steps_per_skill
 
         # -- buffers -----------------------------------------------------------------------------
         new = h0.new_empty
@@ -696,21 +687,57 @@ class _FusedEvaluator:
         self.ret_pi = new(p)
         if p:  # the policy rollouts: [h_j; 1; a_j] of every step, D's and pi's activations
             self.xr = new(d_h + 1 + z, n, p)
-            self.xr[:d_h, 0] = h0[:, None]
             self.xr[d_h] = 1.0
             self.d_pair = _Pair([_with_ones(h0, u + 1, p) for _ in range(2)], self.act)
             self.pr_pair = _Pair([_with_ones(h0, up + 1, p) for _ in range(2)], self.p_act)
-        # Single-step dynamics (§10): k = H calls of D per skill; the k - 1 after the merged
-        # D/R step use D's rows of the composed first layer and D's hidden layers only.
-        self.k = heads.steps_per_skill
-        if self.k > 1:
-            self.w1z_d = self.w1z[:u]  # [u, Z]
-            self.w_comp_d = self.w_comp[:u]  # [u, u+1] on [a; 1]
-            self.w_hid_d = [w[0] for w in self.w_hid]  # [u, u+1]
+        if self.k > 1:  # single-step dynamics: D-only buffers (see _d_only_steps)
             self.dd = [_with_ones(h0, u + 1, s) for _ in range(2)]
             if p:
                 self.xd = new(d_h + 1 + z, p)  # [h'; 1; a_j] of a policy rollout's inner step
                 self.xd[d_h] = 1.0
+        self._pk: _Packed | None = None
+        self.start(heads, h0)
+
+    @classmethod
+    def for_plan(
+        cls, heads: SkiMoHeads, h0: Tensor, n: int, s: int, p: int, gamma: float
+    ) -> _FusedEvaluator:
+        """The evaluator of one plan: the one kept on ``heads`` from the previous plan (its
+        buffers reused, :meth:`start` run with this h_0 and the current weights) when the sizes
+        match, else a new one (kept for the next plan). Every buffer a plan reads is written by
+        that plan first, so reuse changes no number (tested)."""
+        key = (n, s, p, gamma, h0.shape[0], h0.dtype, h0.device)
+        kept = heads.cache.get("evaluator")
+        if kept is not None and kept[0] == key:
+            kept[1].start(heads, h0)
+            return kept[1]
+        ev = cls(heads, h0, n, s, p, gamma)
+        heads.cache["evaluator"] = (key, ev)
+        return ev
+
+    def start(self, heads: SkiMoHeads, h0: Tensor) -> None:
+        """Set up a plan from h_0: the packed weights (re-packed only when a parameter changed,
+        see :func:`_packed`) and what depends on h_0."""
+        d_h, u, s = self.d_h, self.u, self.s
+        pk = _packed(heads, d_h)
+        if pk is not self._pk:
+            self._pk = pk
+            self.w1, self.w1z, self.w_last_d, self.w_comp = pk.w1, pk.w1z, pk.w_last_d, pk.w_comp
+            self.w_hid, self.w_last_r, self.w_pi = pk.w_hid, pk.w_last_r, pk.w_pi
+            self.w1q, self.w_hid_q = pk.w1q, pk.w_hid_q
+            self.ln_r_nat, self.ln_q_nat = pk.ln_r_nat, pk.ln_q_nat
+            # LayerNorm affine for the PyTorch path (_layer_norm_tanh): b expanded over columns.
+            self.ln_r = (pk.ln_r_w, pk.ln_r_b[:, None].expand(u, s).contiguous(), pk.ln_eps_r)
+            ln_q_b = pk.ln_q_b[:, :, None].expand(2, self.uq, self.cp).contiguous()
+            self.ln_q = (pk.ln_q_w, ln_q_b, pk.ln_eps_q)
+            if self.k > 1:  # single-step dynamics (§10): D's rows / layers only
+                self.w1z_d = self.w1z[:u]  # [u, Z]
+                self.w_comp_d = self.w_comp[:u]  # [u, u+1] on [a; 1]
+                self.w_hid_d = [w[0] for w in self.w_hid]  # [u, u+1]
+        hrow = torch.cat([h0, h0.new_ones(1)])
+        self.w0 = torch.cat([(pk.w1[:, : d_h + 1] @ hrow)[:, None], pk.w1z], 1)  # on [1; z_0]
+        if self.p:
+            self.xr[:d_h, 0] = h0[:, None]
 
     @staticmethod
     def _layer_norm_tanh(
