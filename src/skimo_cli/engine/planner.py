@@ -705,7 +705,8 @@ class _FusedEvaluator:
         """The evaluator of one plan: the one kept on ``heads`` from the previous plan (its
         buffers reused, :meth:`start` run with this h_0 and the current weights) when the sizes
         match, else a new one (kept for the next plan). Every buffer a plan reads is written by
-        that plan first, so reuse changes no number (tested)."""
+        that plan first, so reuse changes no number (tested). Hence one plan at a time per
+        PlannerModel (the agent plans sequentially; parallel seeds are separate processes)."""
         key = (n, s, p, gamma, h0.shape[0], h0.dtype, h0.device)
         kept = heads.cache.get("evaluator")
         if kept is not None and kept[0] == key:
