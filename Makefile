@@ -13,13 +13,20 @@ QUICK_DIR ?= quickstart
 help:
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*##/\t/'
 
-system-deps: ## Debian packages for offscreen rendering (EGL on Mesa); skipped when present
+system-deps: ## Debian packages for offscreen rendering (EGL on Mesa) and the native kernels (a C compiler); skipped when present
 	@if ldconfig -p 2>/dev/null | grep -q 'libEGL_mesa.so'; then \
 		echo "system-deps: Mesa EGL present"; \
 	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null; \
 	else \
 		echo "system-deps: install Mesa EGL for offscreen rendering: sudo apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri"; \
+	fi
+	@if command -v cc >/dev/null || command -v gcc >/dev/null || command -v clang >/dev/null; then \
+		echo "system-deps: C compiler present (native kernels, docs/install.md)"; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq gcc libc6-dev >/dev/null || echo "system-deps: no gcc; the native kernels fall back to PyTorch"; \
+	else \
+		echo "system-deps: no C compiler: the native kernels fall back to PyTorch (sudo apt-get install gcc)"; \
 	fi
 
 $(PY):
