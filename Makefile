@@ -71,6 +71,7 @@ docs: ## Regenerate docs/presets.md from the schema
 bench: ## Benchmarks (print a table, write JSON under benchmarks/results/)
 	$(PY) benchmarks/maze.py
 	$(PY) benchmarks/kitchen.py
+	$(PY) benchmarks/native.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache $(QUICK_DIR)

@@ -1,0 +1,176 @@
+"""Benchmark the native element-wise kernels (``skimo_cli.engine.native``) against PyTorch.
+
+    python benchmarks/native.py [--out benchmarks/results/native.json] [--threads 1 2]
+
+For the shapes the planner and the networks use, the best of 5 timed runs of many calls, in
+microseconds per call and nanoseconds per value, with 1 and 2 torch threads:
+
+* ELU in place on a [2, 128, 512] view of a [2, 129, 512] buffer (a Maze plan's stacked
+  hidden activations) and on a contiguous [1280, 128] tensor (the downstream update's critic
+  rows): the native kernel against PyTorch's clamp(x, 0, e^x - 1) in three passes (what the
+  fallback runs) and against ``F.elu``;
+* the ELU backward from its output, g * (1 + min(out, 0)), [1280, 128]: native against the
+  two PyTorch passes of the fallback;
+* LayerNorm + tanh of a feature-major [128, 512] activation (R's first layer in the planner):
+  native against the seven PyTorch ops of the planner's fallback.
+
+Each kernel is called directly, whatever the thread rule of ``native`` would choose; the table
+says which one that rule picks. The JSON records the kernels' status line.
+
+Read the two-thread rows with care: in isolation PyTorch's passes, split over both cores, beat
+the single-threaded kernel on these sizes (and the kernel itself runs slower than on one thread,
+reading the half of its input the other core's reset copy left in that core's cache), yet whole
+Maze plans on two threads are faster with the kernels (60 against 66 ms, benchmarks/plan.py
+style A/B), which is what the rule in engine/native.py was set from.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from _bench import machine_info, make_report, run_worker, write_report
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+
+def _best_us(fn, calls: int) -> float:
+    for _ in range(max(10, calls // 20)):
+        fn()
+    best = float("inf")
+    for _ in range(5):
+        t = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        best = min(best, (time.perf_counter() - t) / calls)
+    return best * 1e6
+
+
+def worker(threads: int) -> dict:
+    import torch
+    import torch.nn.functional as F
+
+    from skimo_cli.engine import native
+
+    torch.set_num_threads(threads)
+    lib = native.library()
+    if lib is None:
+        raise SystemExit(f"native kernels unavailable: {native.status()}")
+    g = torch.Generator().manual_seed(0)
+    zero = torch.zeros(())
+    rows = []
+
+    def add(case, numel, impl, us, picked):
+        rows.append(
+            {
+                "case": case,
+                "impl": impl,
+                "us_per_call": us,
+                "ns_per_value": 1e3 * us / numel,
+                "numel": numel,
+                "picked_by_rule": picked,
+            }  # fmt: skip
+        )
+
+    # ELU on the planner's stacked view, and on contiguous critic rows
+    buf = torch.randn(2, 129, 512, generator=g) * 2
+    view = buf[:, :128]
+    dense = torch.randn(1280, 128, generator=g) * 2
+    for case, x in (("elu [2,128,512] view", view), ("elu [1280,128]", dense)):
+        x0, tmp = x.clone(), torch.empty_like(x)
+        lay = native._layout(x)
+        numel = x.numel()
+        rule = native._serial(numel)
+
+        def nat(x=x, x0=x0, lay=lay):
+            x.copy_(x0)
+            lib.skimo_elu(x.data_ptr(), *lay)
+
+        def three(x=x, x0=x0, tmp=tmp):
+            x.copy_(x0)
+            torch.exp(x, out=tmp).sub_(1.0)
+            torch.clamp(x, min=zero, max=tmp, out=x)
+
+        def felu(x=x, x0=x0):
+            x.copy_(x0)
+            F.elu_(x)
+
+        def copy_only(x=x, x0=x0):
+            x.copy_(x0)
+
+        base = _best_us(copy_only, 2000)  # the reset copy, subtracted from each
+        add(case, numel, "native", _best_us(nat, 2000) - base, rule)
+        add(case, numel, "pytorch 3 passes", _best_us(three, 2000) - base, not rule)
+        add(case, numel, "F.elu", _best_us(felu, 2000) - base, False)
+
+    # ELU backward from the output
+    out = F.elu(dense)
+    grad = torch.randn(1280, 128, generator=g)
+    dst = torch.empty_like(grad)
+    numel = grad.numel()
+    rule = native._serial(numel)
+    add("elu backward [1280,128]", numel, "native",
+        _best_us(lambda: lib.skimo_elu_grad(grad.data_ptr(), out.data_ptr(), dst.data_ptr(),
+                                            numel), 2000), rule)  # fmt: skip
+
+    def grad_torch():
+        t = torch.clamp_max(out, 0.0, out=dst)
+        torch.addcmul(grad, grad, t, out=t)
+
+    add("elu backward [1280,128]", numel, "pytorch 2 passes", _best_us(grad_torch, 2000), not rule)
+
+    # LayerNorm + tanh, feature-major [u, M]
+    u, m = 128, 512
+    y = torch.randn(u, m, generator=g)
+    y -= y.mean(0)
+    w, b = torch.rand(u, generator=g) + 0.5, torch.randn(u, generator=g)
+    o, scr = torch.empty_like(y), torch.empty_like(y)
+    w_col, b_full, eps = w[:, None] * u**0.5, b[:, None].expand(u, m).contiguous(), u * 1e-5
+    w_s = (w * u**0.5).contiguous()
+    eps_t = torch.tensor(eps)
+    rule = native._serial(y.numel())
+    add("layernorm+tanh [128,512]", y.numel(), "native",
+        _best_us(lambda: native.try_ln_tanh(y, w_s, b, eps, o), 2000), rule)  # fmt: skip
+
+    def ln_torch():
+        torch.mul(y, y, out=scr)
+        r = scr.sum(-2, keepdim=True).add_(eps_t).rsqrt_()
+        torch.matmul(w_col, r, out=scr)
+        torch.addcmul(b_full, y, scr, out=o).tanh_()
+
+    add("layernorm+tanh [128,512]", y.numel(), "pytorch 7 ops", _best_us(ln_torch, 2000), not rule)
+    return {"threads": threads, "native_kernels": native.status(), "rows": rows}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "native.json"))
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker is not None:
+        print(json.dumps(worker(args.worker)))
+        return 0
+    load_before = os.getloadavg()
+    results = [run_worker([sys.executable, __file__, "--worker", str(t)]) for t in args.threads]
+    print(f"{'case':<26} {'impl':<18} {'thr':>3} {'us/call':>8} {'ns/value':>8}  rule picks")
+    for res in results:
+        for r in res["rows"]:
+            print(
+                f"{r['case']:<26} {r['impl']:<18} {res['threads']:>3} {r['us_per_call']:>8.1f} "
+                f"{r['ns_per_value']:>8.3f}  {'yes' if r['picked_by_rule'] else ''}"
+            )
+    print(f"native kernels: {results[0]['native_kernels']}")
+    write_report(args.out, make_report(machine_info(args.threads), load_before, results))
+    if args.out:
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
