@@ -5,6 +5,7 @@ self-check -- each of which must leave the same functions working through PyTorc
 
 from __future__ import annotations
 
+import os
 import stat
 from pathlib import Path
 
@@ -259,3 +260,54 @@ def test_portable_build_matches_torch(tmp_path):
     lib.skimo_ln_tanh(y.data_ptr(), 1, 0, 64, 37, 37, w8.data_ptr(), b.data_ptr(),
                       64e-5, res.data_ptr(), 0, 37)  # fmt: skip
     assert torch.allclose(res.double(), _ln_tanh_reference(y, w, b, 1e-5), atol=2e-6)
+
+
+@needs_native
+def test_unwritable_cache_folder_builds_in_a_temporary_one(fresh_native, monkeypatch, tmp_path):
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("")  # the cache root is a file: no folder can be made under it
+    monkeypatch.setenv("XDG_CACHE_HOME", str(blocker))
+    monkeypatch.setattr(native, "_fallback_dir", lambda: tmp_path / "fallback")
+    assert native.library() is not None
+    assert f" in {tmp_path / 'fallback'}," in native.status()
+    assert len(list((tmp_path / "fallback").glob("skimo_native-*.so"))) == 1
+    x = torch.randn(50)
+    assert torch.allclose(native.elu_(x.clone()), F.elu(x), rtol=3e-7, atol=1e-7)
+
+
+@needs_native
+def test_compiler_without_march_native_gets_the_portable_build(fresh_native, monkeypatch, tmp_path):
+    real = native._compiler()
+    picky = tmp_path / "pickycc"
+    picky.write_text(
+        '#!/bin/sh\nfor a in "$@"; do [ "$a" = -march=native ] && '
+        "{ echo 'pickycc: error: unknown -march' >&2; exit 1; }; done\n"
+        f'exec "{real}" "$@"\n'
+    )
+    picky.chmod(picky.stat().st_mode | stat.S_IEXEC)
+    monkeypatch.setenv(native.ENV_CC, str(picky))
+    assert native.library() is not None
+    assert native.status().endswith("pickycc, portable flags)")
+    built = list(fresh_native.glob("skimo_native-*.so"))
+    assert len(built) == 1
+    native.reset()  # the next process finds the portable build (its own cache name)
+    assert native.library() is not None and native.status().startswith(f"on ({built[0].name}")
+    assert list(fresh_native.glob("*")) == built
+
+
+@needs_native
+def test_concurrent_first_builds(tmp_path):
+    import subprocess
+    import sys
+
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache")}
+    code = "from skimo_cli.engine import native; print(native.status())"
+    procs = [
+        subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, text=True)
+        for _ in range(3)
+    ]
+    outs = [p.communicate(timeout=120)[0] for p in procs]
+    assert all(o.startswith("on (") for o in outs), outs
+    folder = tmp_path / "cache" / "skimo" / "native"
+    assert len(list(folder.glob("skimo_native-*.so"))) == 1
+    assert not list(folder.glob("*.tmp*"))  # no temporary left behind

@@ -81,6 +81,16 @@ def cache_dir() -> Path:
     return default_cache_dir() / "native"
 
 
+def _fallback_dir() -> Path:
+    """Where the library goes when the cache folder cannot be written (read-only home)."""
+    uid = os.getuid() if hasattr(os, "getuid") else "user"
+    return Path(tempfile.gettempdir()) / f"skimo-native-{uid}"
+
+
+class BuildError(OSError):
+    """The compiler ran and failed (as opposed to a folder that cannot be written)."""
+
+
 def _build(cc: str, flags: list[str], out: Path) -> None:
     """Compile SOURCE to ``out`` atomically (temporary name in the same folder, then rename)."""
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -95,7 +105,7 @@ def _build(cc: str, flags: list[str], out: Path) -> None:
         )
         if proc.returncode != 0:
             last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
-            raise OSError(f"{Path(cc).name} exited with {proc.returncode}: {last}")
+            raise BuildError(f"{Path(cc).name} exited with {proc.returncode}: {last}")
         os.replace(tmp, out)
     finally:
         if os.path.exists(tmp):
@@ -135,34 +145,58 @@ def _self_check(lib: ctypes.CDLL) -> str | None:
     return None
 
 
+def _library_name(cc: str, flags: list[str]) -> str:
+    """The cached library's file name: a key of the source, the compiler, the flags, the CPU."""
+    stat = os.stat(cc)
+    key = hashlib.sha256(
+        b"\0".join(
+            [
+                SOURCE.read_bytes(),
+                f"{os.path.realpath(cc)}:{stat.st_size}:{stat.st_mtime_ns}".encode(),
+                " ".join(flags).encode(),
+                _cpu_id().encode(),
+            ]
+        )
+    ).hexdigest()[:16]
+    return f"skimo_native-{key}.so"
+
+
+def _ensure(cc: str, flags: list[str]) -> Path:
+    """The library built with ``flags``: from the cache, else compiled into it (or, when the
+    cache folder cannot be written, into a per-user temporary folder). Raises BuildError when
+    the compiler fails, OSError when no folder can be written."""
+    name = _library_name(cc, flags)
+    for folder in (cache_dir(), _fallback_dir()):
+        path = folder / name
+        if path.exists():
+            return path
+        try:
+            _build(cc, flags, path)
+            return path
+        except BuildError:
+            raise
+        except OSError:
+            if folder != cache_dir():
+                raise
+    raise AssertionError("unreachable")
+
+
 def _load() -> tuple[ctypes.CDLL | None, str]:
     if os.environ.get(ENV_SWITCH, "1").strip() == "0":
         return None, f"off ({ENV_SWITCH}=0)"
     cc = _compiler()
     if cc is None:
         return None, "off (no C compiler found: install gcc or clang, or set SKIMO_NATIVE_CC)"
-    flags = _flags()
+    # for this CPU first; a compiler that refuses -march=native gets the portable build
+    candidates = [_flags()] + ([_BASE_FLAGS] if _flags() != _BASE_FLAGS else [])
     try:
-        stat = os.stat(cc)
-        key = hashlib.sha256(
-            b"\0".join(
-                [
-                    SOURCE.read_bytes(),
-                    f"{os.path.realpath(cc)}:{stat.st_size}:{stat.st_mtime_ns}".encode(),
-                    " ".join(flags).encode(),
-                    _cpu_id().encode(),
-                ]
-            )
-        ).hexdigest()[:16]
-        path = cache_dir() / f"skimo_native-{key}.so"
-        if not path.exists():
+        for i, flags in enumerate(candidates):
             try:
-                _build(cc, flags, path)
-            except OSError:
-                if flags == _BASE_FLAGS:
+                path = _ensure(cc, flags)
+                break
+            except BuildError:
+                if i == len(candidates) - 1:
                     raise
-                flags = _BASE_FLAGS  # e.g. a compiler without -march=native: portable build
-                _build(cc, flags, path)
         lib = ctypes.CDLL(str(path))
         _bind(lib)
     except (OSError, subprocess.SubprocessError, AttributeError) as exc:
@@ -171,7 +205,8 @@ def _load() -> tuple[ctypes.CDLL | None, str]:
     if problem is not None:
         return None, f"off (self-check failed: {problem})"
     arch = " ".join(flags[len(_BASE_FLAGS) :]) or "portable flags"
-    return lib, f"on ({path.name}, {Path(cc).name}, {arch})"
+    where = "" if path.parent == cache_dir() else f" in {path.parent}"
+    return lib, f"on ({path.name}{where}, {Path(cc).name}, {arch})"
 
 
 def library() -> ctypes.CDLL | None:
