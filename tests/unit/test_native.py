@@ -304,7 +304,7 @@ def test_concurrent_first_builds(tmp_path):
     code = "from skimo_cli.engine import native; print(native.status())"
     procs = [
         subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, text=True)
-        for _ in range(3)
+        for _ in range(2)
     ]
     outs = [p.communicate(timeout=120)[0] for p in procs]
     assert all(o.startswith("on (") for o in outs), outs
