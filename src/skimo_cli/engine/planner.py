@@ -42,8 +42,10 @@ much as the matmuls. The fused evaluator therefore
   (and the twin Q heads') as one ``bmm`` each;
 * composes D's last, linear layer into the next step's first layer, so the intermediate h_j
   are never formed (h_n is), and uses at step 0 that all candidates share h_0;
-* computes LayerNorm from centred first-layer weights (the matmul yields x - mean x) and ELU in
-  three in-place passes, clamp(x, 0, e^x - 1);
+* computes LayerNorm from centred first-layer weights (the matmul yields x - mean x); ELU and
+  LayerNorm + tanh run as one native pass each (``engine/native.py``; without the native
+  kernels, ELU is three in-place PyTorch passes, clamp(x, 0, e^x - 1));
+* pads the terminal's C columns to a multiple of 16 (MKL's faster shapes);
 * evaluates the policy trajectories' D and R once per plan (step 2), not per iteration.
 
 Single-step dynamics (``model.dynamics: single_step``, algorithm.md §10): a skill step is H
@@ -53,8 +55,10 @@ calls of the one-step D with the same skill, so a plan makes H*n calls of D per 
 H - 1 more D-only steps (D's last layer again composed into the next first layer). R, Q and
 pi still read the skill-boundary states.
 
-Everything is packed per call from the live parameters (~1.5 ms at Maze sizes), so a
-``PlannerModel`` can be built once and reused across updates. Nothing inside the iterations
+The packed weights are copies of the live parameters, re-made whenever a parameter's value has
+changed since the last plan (checked by value: ~0.45 ms against ~1.9 ms of packing at Maze
+sizes), and the evaluator's buffers are kept from one plan to the next, so a ``PlannerModel``
+is built once and reused across updates (one plan at a time). Nothing inside the iterations
 synchronises with the host: no ``.item()``, no branching on tensor values, no ``.cpu()``.
 """
 
