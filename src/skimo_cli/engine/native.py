@@ -250,14 +250,27 @@ def _layout(x: Tensor) -> tuple[int, int, int, int, int] | None:
 _ZERO: dict[tuple[torch.dtype, torch.device], Tensor] = {}
 
 
-def _torch_elu_(x: Tensor, scratch: Tensor | None = None) -> None:
-    """ELU in place with PyTorch ops: clamp(x, 0, e^x - 1) (see nets._elu_)."""
-    key = (x.dtype, x.device)
+def _zero(like: Tensor) -> Tensor:
+    """A cached 0-dim zero of ``like``'s dtype and device (clamp's tensor ``min``: a Python
+    scalar there would cost a conversion per call)."""
+    key = (like.dtype, like.device)
     z = _ZERO.get(key)
     if z is None:
-        z = _ZERO[key] = torch.zeros((), dtype=x.dtype, device=x.device)
-    t = torch.exp(x, out=scratch).sub_(1.0)
-    torch.clamp(x, min=z, max=t, out=x)
+        z = _ZERO[key] = torch.zeros((), dtype=like.dtype, device=like.device)
+    return z
+
+
+def _torch_elu(x: Tensor, out: Tensor, scratch: Tensor | None = None) -> None:
+    """out = ELU(x) with PyTorch ops, clamp(x, 0, e^x - 1) in 3 passes (identical to ELU up to
+    6e-8 absolute, ~2.5x faster than F.elu): for x > 0, e^x - 1 >= x (e^x may be inf); for
+    x <= 0, e^x - 1 <= 0 = min and clamp returns max. ``scratch``: x's shape, or None; out may
+    be x, and is used as the scratch when it is not."""
+    t = torch.exp(x, out=scratch if out is x else out).sub_(1.0)
+    torch.clamp(x, min=_zero(x), max=t, out=out)
+
+
+def _torch_elu_(x: Tensor, scratch: Tensor | None = None) -> None:
+    _torch_elu(x, x, scratch)
 
 
 def elu_(x: Tensor, scratch: Tensor | None = None) -> Tensor:
@@ -284,6 +297,14 @@ def _serial(numel: int) -> bool:
     """Whether the single-threaded kernel should take an op over ``numel`` elements."""
     threads = torch.get_num_threads()
     return threads == 1 or numel < SERIAL_ELEMS_PER_THREAD * threads
+
+
+def elu_out(x: Tensor, out: Tensor) -> Tensor:
+    """out = ELU(x) (out may be x): the native kernel when :func:`try_elu_out` applies, else
+    PyTorch ops."""
+    if not try_elu_out(x, out):
+        _torch_elu(x, out)
+    return out
 
 
 def _flat(x: Tensor) -> bool:

@@ -54,31 +54,13 @@ def default_linear_init_(weight: Tensor, bias: Tensor, generator: torch.Generato
 
 
 # ------------------------------------------------------------------------------------------------
-# Activations. ELU is computed from exp(x) - 1 (see _elu_): identical to ELU(alpha=1) up to
-# 6e-8 absolute, and ~2.5x faster than F.elu on our CPU build (its expm1 path is slow).
-
-
-_ZEROS: dict[tuple[torch.dtype, torch.device], Tensor] = {}
-
-
-def _zero(like: Tensor) -> Tensor:
-    """A cached 0-dim zero of ``like``'s dtype and device (clamp's tensor ``min``)."""
-    key = (like.dtype, like.device)
-    z = _ZEROS.get(key)
-    if z is None:
-        z = _ZEROS[key] = torch.zeros((), dtype=like.dtype, device=like.device)
-    return z
+# Activations. ELU comes from engine/native.py: one native pass where it applies, else
+# clamp(x, 0, e^x - 1) in PyTorch ops (identical to ELU(alpha=1) up to 6e-8 absolute).
 
 
 def _elu_(x: Tensor, buf: Tensor | None = None) -> Tensor:
-    """ELU in place: one pass of the native kernel (engine/native.py) when it applies, else
-    clamp(x, 0, e^x - 1) (3 passes): for x > 0, e^x - 1 >= x (e^x may be inf); for x <= 0,
-    e^x - 1 <= 0 = min and clamp returns max. ``buf``: scratch of x's shape (allocated when
-    None)."""
-    if native.try_elu_out(x, x):
-        return x
-    t = torch.exp(x, out=buf).sub_(1.0)
-    return torch.clamp(x, min=_zero(x), max=t, out=x)
+    """ELU in place (``native.elu_``); ``buf``: scratch of x's shape for the PyTorch path."""
+    return native.elu_(x, buf)
 
 
 def _act_inplace(name: str) -> Callable[..., Tensor]:
@@ -98,27 +80,22 @@ def _act_inplace(name: str) -> Callable[..., Tensor]:
 class _ELU(torch.autograd.Function):
     """ELU (alpha = 1) with a two-pass backward: elu'(x) = 1 + min(elu(x), 0).
 
-    Forward: clamp(x, 0, e^x - 1) in 3 passes (as ``_elu_``); autograd through such a formula
+    Forward: ``native.elu_out`` (one native pass, or clamp(x, 0, e^x - 1) in 3 PyTorch passes);
+    backward from the output (:func:`_mul_act_grad`). Autograd through the clamp formula
     costs about 8 element-wise passes in the backward, this one 2 (measured: the downstream
     update's critic backward roughly halves, benchmarks/rl_update.py).
     """
 
     @staticmethod
     def forward(ctx, x: Tensor) -> Tensor:  # type: ignore[override]
-        out = torch.empty_like(x)
-        if not native.try_elu_out(x, out):
-            torch.exp(x, out=out).sub_(1.0)  # clamp(x, 0, e^x - 1) = ELU(x), see _elu_
-            torch.clamp(x, min=_zero(x), max=out, out=out)
+        out = native.elu_out(x, torch.empty_like(x))
         ctx.save_for_backward(out)
         return out
 
     @staticmethod
     def backward(ctx, grad: Tensor) -> Tensor:  # type: ignore[override]
         (out,) = ctx.saved_tensors
-        dst = torch.empty_like(out)
-        if native.try_elu_grad(grad, out, dst):
-            return dst
-        return torch.addcmul(grad, grad, torch.clamp_max(out, 0.0))
+        return _mul_act_grad("elu", grad.contiguous(), out)
 
 
 def activation_fn(name: str) -> Callable[[Tensor], Tensor]:
