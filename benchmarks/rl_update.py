@@ -13,11 +13,10 @@ Maze within 2x).
 FLOP count: every matmul of the update at 2*in*out per row per Linear forward; backward
 2*in*out per row for each weight gradient that is needed plus 2*in*out per row for each input
 gradient that is needed (none into observations, none into sg(h) inputs of the actor's first
-layer; actor-side D and Q run with detached parameters, so only input gradients). Not
-counted: element-wise work (activations, LayerNorm, the 100-sample MC-KLs, Adam), and the
-weight gradients the fused MLP kernel computes anyway for the actor's detached-parameter D
-calls (``wasted_gflop``), so the floor is a lower bound. Other processes may share the cores
-(the JSON records the load average).
+layer; actor-side D and Q run with detached parameters, so only input gradients -- the fused
+MLP and critic kernels skip the weight gradients of parameters without grad). Not counted:
+element-wise work (activations, LayerNorm, the 100-sample MC-KLs, Adam), so the floor is a
+lower bound. Other processes may share the cores (the JSON records the load average).
 """
 
 from __future__ import annotations
@@ -62,8 +61,8 @@ def _cost(rows: int, shapes, *, weight_grad: bool, input_grad: bool, first_input
     return fwd, bwd
 
 
-def update_flops(preset) -> tuple[dict[str, float], float]:
-    """GFLOPs of one update by component, and the wasted (not needed) GFLOPs."""
+def update_flops(preset) -> dict[str, float]:
+    """GFLOPs of one update by component."""
     m, env, rl = preset.model, preset.env, preset.rl
     b, n = rl.batch_size, rl.planning_horizon
     od, u, dh, z, nl = env.obs_dim, m.hidden_dim, m.state_embed_dim, m.skill_dim, m.num_layers
@@ -106,7 +105,6 @@ def update_flops(preset) -> tuple[dict[str, float], float]:
     out["actor: p_frozen (BN)"] = _cost(
         b * n, pol, weight_grad=False, input_grad=False, first_input_grad=False
     )
-    wasted = 0.0
     if rl.actor_objective == "imagined" and n > 1:
         r = b * (n - 1)
         out["actor: pi(h^_t), t>=1"] = _cost(
@@ -115,11 +113,10 @@ def update_flops(preset) -> tuple[dict[str, float], float]:
         out["actor: D rollout (input grad)"] = _cost(
             r, dyn, weight_grad=False, input_grad=True, first_input_grad=True
         )
-        wasted = sum(2 * i * o * r for i, o in dyn)  # the fused kernel's dW of every layer
     out["actor: Q twin (BN, input grad)"] = tuple(
         2 * x for x in _cost(b * n, head, weight_grad=False, input_grad=True, first_input_grad=True)
     )
-    return {key: (f + bw) / 1e9 for key, (f, bw) in out.items()}, wasted / 1e9
+    return {key: (f + bw) / 1e9 for key, (f, bw) in out.items()}
 
 
 def synthetic_batch(preset, generator):
@@ -161,7 +158,7 @@ def worker(case: str, warmup: int, timed: int, threads: int) -> dict:
     matmul_rate(a, bm, 3)
     for _ in range(warmup):
         learner.update(batch, g)
-    breakdown, wasted = update_flops(preset)
+    breakdown = update_flops(preset)
     total = sum(breakdown.values())
     times, peaks = [], []
     for _ in range(timed):
@@ -187,7 +184,6 @@ def worker(case: str, warmup: int, timed: int, threads: int) -> dict:
         "min_ms": 1e3 * min(times),
         "gflop_per_update": total,
         "gflop_breakdown": breakdown,
-        "wasted_gflop": wasted,
         "matmul_peak_gflops_per_update": peaks,
         "matmul_peak_gflops": best,
         "floor_ms": 1e3 * floor,

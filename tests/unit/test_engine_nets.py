@@ -109,6 +109,49 @@ def test_fused_mlp_single_chunk_paths_match_autograd(act: str, rows: int) -> Non
             torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-8)
 
 
+@pytest.mark.parametrize("rows", [40, 3000])  # the small-M path; many staged chunks
+@pytest.mark.parametrize("grouped", [False, True])
+def test_fused_mlp_with_frozen_parameters_skips_their_gradients(
+    rows: int, grouped: bool, small_chunks: None
+) -> None:
+    """Parameters without grad (the actor's detached-parameter call through D): the input
+    gradient still equals autograd's, and the backward runs no weight-gradient GEMM."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class CountMM(TorchDispatchMode):
+        calls = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func.overloadpacket in (torch.ops.aten.mm, torch.ops.aten.addmm_):
+                self.calls += 1
+            return func(*args, **(kwargs or {}))
+
+    g = gen(6)
+    mlp = MLP(6 + 2, 5, 9, 4, "elu", generator=g).double()
+    x = torch.randn(rows // 10, 10, 6, generator=g, dtype=torch.float64, requires_grad=True)
+    extra = torch.randn(rows // 10, 2, generator=g, dtype=torch.float64)
+    up = torch.randn(rows // 10, 10, 5, generator=g, dtype=torch.float64)
+    flat = torch.cat([x, extra[:, None].expand(-1, 10, 2)], -1)
+
+    def input_grad(fn) -> tuple[torch.Tensor, int]:
+        out = fn()
+        counter = CountMM()
+        with counter:
+            (gx,) = torch.autograd.grad((out * up).sum(), [x])
+        return gx, counter.calls
+
+    fused = (lambda: mlp.forward_grouped(x, extra)) if grouped else (lambda: mlp(flat))
+    mlp.requires_grad_(False)
+    gx_ref, _ = input_grad(lambda: mlp._plain(flat))
+    gx, mm_frozen = input_grad(fused)
+    torch.testing.assert_close(gx, gx_ref, atol=1e-10, rtol=1e-8)
+    mlp.requires_grad_(True)
+    gx_trained, mm_trained = input_grad(fused)
+    torch.testing.assert_close(gx_trained, gx_ref, atol=1e-10, rtol=1e-8)
+    chunks = len(range(0, rows, 256))  # 256-row chunks (small_chunks); 40 rows: the lean path
+    assert mm_trained - mm_frozen == 4 * chunks  # one dW GEMM per layer and chunk
+
+
 def test_fused_mlp_gradcheck_small() -> None:
     g = gen(3)
     mlp = MLP(3, 2, 4, 3, "elu", generator=g).double()

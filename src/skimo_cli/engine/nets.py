@@ -217,6 +217,10 @@ class _FusedMLP(torch.autograd.Function):
         saved = ctx.saved_tensors
         x, hidden, weights = saved[0], saved[1:n], saved[n:]
         w_t = [w.T for w in weights]
+        # Which parameter gradients are wanted: none for detached parameters (the actor's
+        # functional_call through D), so their dW GEMMs and bias sums are skipped.
+        need_w = ctx.needs_input_grad[3::2]
+        need_b = ctx.needs_input_grad[4::2]
         if ctx.lean:  # the small-M path of forward: plain matmuls on whole tensors
             ins = (x, *hidden)
             g = grad_out.contiguous()
@@ -225,11 +229,12 @@ class _FusedMLP(torch.autograd.Function):
             for i in range(n - 1, -1, -1):
                 if i < n - 1:
                     g = _mul_act_grad(act, g, ins[i + 1])
-                grads_w[2 * i] = torch.mm(ins[i].T, g)
-                if i == 0 and group:
-                    grads_w[1] = g.view(-1, group, g.shape[1]).sum(1)
-                else:
-                    grads_w[2 * i + 1] = g.sum(0)
+                if need_w[i]:
+                    grads_w[2 * i] = torch.mm(ins[i].T, g)
+                if need_b[i]:
+                    grads_w[2 * i + 1] = (
+                        g.view(-1, group, g.shape[1]).sum(1) if i == 0 and group else g.sum(0)
+                    )
                 if i > 0:
                     g = torch.mm(g, w_t[i])
                 elif ctx.needs_input_grad[0]:
@@ -238,9 +243,11 @@ class _FusedMLP(torch.autograd.Function):
         in_chunks = [t.split(chunk) for t in (x, *hidden)]  # inputs of Linear i, by chunk
         grad_chunks = grad_out.contiguous().split(chunk)
         num = len(grad_chunks)
-        gw = [torch.zeros_like(w) for w in weights]
-        gb_part = [w.new_empty(num, w.shape[1]) for w in weights]  # per-chunk bias-grad sums
-        gb0 = x.new_empty(ctx.bias0_shape) if group else None
+        gw = [torch.zeros_like(w) if need_w[i] else None for i, w in enumerate(weights)]
+        gb_part = [  # per-chunk bias-grad sums
+            w.new_empty(num, w.shape[1]) if need_b[i] else None for i, w in enumerate(weights)
+        ]
+        gb0 = x.new_empty(ctx.bias0_shape) if group and need_b[0] else None
         gb0_chunks = gb0.split(chunk // group) if gb0 is not None else None
         gx = torch.empty_like(x) if ctx.needs_input_grad[0] else None
         gx_chunks = gx.split(chunk) if gx is not None else None
@@ -256,11 +263,13 @@ class _FusedMLP(torch.autograd.Function):
                     cols = g.shape[1]
                     dst = bufs[k][: rows * cols].view(rows, cols)
                     g, k = _mul_act_grad(act, g, in_chunks[i + 1][c], dst), 1 - k
-                gw[i].addmm_(in_chunks[i][c].T, g)
+                w_grad, b_part = gw[i], gb_part[i]
+                if w_grad is not None:
+                    w_grad.addmm_(in_chunks[i][c].T, g)
                 if i == 0 and gb0_chunks is not None:
                     torch.sum(g.view(-1, group, g.shape[1]), dim=1, out=gb0_chunks[c])
-                else:
-                    torch.sum(g, 0, out=gb_part[i][c])
+                elif b_part is not None and not (i == 0 and group):
+                    torch.sum(g, 0, out=b_part[c])
                 if i > 0:
                     cols = w_t[i].shape[1]
                     dst = bufs[k][: rows * cols].view(rows, cols)
@@ -268,7 +277,8 @@ class _FusedMLP(torch.autograd.Function):
                 elif gx_chunks is not None:
                     torch.mm(g, w_t[0], out=gx_chunks[c])
         gb = [
-            gb0 if (i == 0 and gb0 is not None) else part.sum(0) for i, part in enumerate(gb_part)
+            gb0 if (i == 0 and group) else None if part is None else part.sum(0)
+            for i, part in enumerate(gb_part)
         ]
         grads: list[Tensor | None] = [gx, None, None]
         for w_grad, b_grad in zip(gw, gb, strict=True):
