@@ -260,6 +260,9 @@ def test_portable_build_matches_torch(tmp_path):
     lib.skimo_ln_tanh(y.data_ptr(), 1, 0, 64, 37, 37, w8.data_ptr(), b.data_ptr(),
                       64e-5, res.data_ptr(), 0, 37)  # fmt: skip
     assert torch.allclose(res.double(), _ln_tanh_reference(y, w, b, 1e-5), atol=2e-6)
+    assert lib.skimo_simd() == 0
+    xs = _rt_inputs()  # the round trip's plain loops (libm tanhf / atanhf)
+    _assert_round_trip_accurate(*_rt_elementwise(lib, xs), xs)
 
 
 @needs_native
@@ -311,3 +314,124 @@ def test_concurrent_first_builds(tmp_path):
     folder = tmp_path / "cache" / "skimo" / "native"
     assert len(list(folder.glob("skimo_native-*.so"))) == 1
     assert not list(folder.glob("*.tmp*"))  # no temporary left behind
+
+
+# -- the Monte-Carlo KL's round-trip moments ---------------------------------------------------
+
+RT_CLAMP32 = 0.99999994  # float32(0.99999997): the largest float below 1
+
+
+def _rt_moments_torch(loc, scale, noise, center):
+    """The six moments with PyTorch ops (as distributions._RoundTripMoments' own path)."""
+    y = torch.tanh(torch.addcmul(loc, scale, noise))
+    mask = (y.abs() <= RT_CLAMP32).to(y.dtype)
+    d = torch.atanh(y.clamp(-RT_CLAMP32, RT_CLAMP32)) - center
+    return torch.stack(
+        [d.mean(0), d.square().mean(0), mask.mean(0), (mask * noise).mean(0),
+         (mask * d).mean(0), (mask * noise * d).mean(0)]
+    )  # fmt: skip
+
+
+def _rt_elementwise(lib_or_none, x):
+    """x' = atanh(clamp(tanh(x))) and the mask through the kernel (one sample, scale 0)."""
+    zero, noise = torch.zeros_like(x), torch.zeros(1, x.numel())
+    if lib_or_none is None:
+        out = native.try_round_trip_moments(x, zero, noise, zero, True)
+    else:
+        out = torch.empty(6, x.numel())
+        lib_or_none.skimo_rt_moments(x.data_ptr(), zero.data_ptr(), noise.data_ptr(),
+                                     zero.data_ptr(), 1, x.numel(), out.data_ptr(), 1)  # fmt: skip
+    assert out is not None
+    return out[0], out[2]
+
+
+def _assert_round_trip_accurate(got, mask, x):
+    """Against float64: a correctly rounded float32 tanh, the clamp, an exact atanh. The mask
+    must be exact; x' within the effect of 1.5 ulp of tanh (amplified by 1 / (1 - y^2), the
+    round trip's own sensitivity) plus 4 ulp of x'."""
+    y = torch.tanh(x.double()).float()
+    assert torch.equal(mask.bool(), y.abs() <= RT_CLAMP32)
+    ref = torch.atanh(y.clamp(-RT_CLAMP32, RT_CLAMP32).double())
+    ya = y.double().abs().clamp(max=RT_CLAMP32)
+    ulp_y = torch.where(ya >= 0.5, torch.full_like(ya, 2.0**-24), ya * 2.0**-23)
+    tol = 1.5 * ulp_y / (1 - ya.square()) + 4 * 2.0**-23 * ref.abs() + 1e-45
+    err = (got.double() - ref).abs()
+    worst = int(torch.argmax(err / tol))
+    assert bool((err <= tol).all()), (
+        f"x={float(x[worst])!r}: {float(got[worst])!r} vs {float(ref[worst])!r}"
+    )
+
+
+def _rt_inputs():
+    return torch.cat([torch.linspace(-12.0, 12.0, 240001), torch.logspace(-30, 1, 2000),
+                      -torch.logspace(-30, 1, 2000), torch.tensor([0.0, -0.0, 30.0, -30.0])])  # fmt: skip
+
+
+@needs_native
+def test_round_trip_matches_float64_and_saturates_like_the_clamp():
+    if not native.library().skimo_simd():
+        pytest.skip("this build has no AVX-512 round trip (PyTorch ops are used instead)")
+    x = _rt_inputs()
+    got, mask = _rt_elementwise(None, x)
+    _assert_round_trip_accurate(got, mask, x)
+    flipped, _ = _rt_elementwise(None, -x)
+    assert torch.equal(flipped, -got)  # odd
+    big = x.abs() >= 9.1  # tanh is +-1 there: clamped, x' = +-atanh(RT_CLAMP32), no gradient
+    assert torch.equal(
+        got[big].abs(), torch.full_like(got[big], float(torch.atanh(torch.tensor(RT_CLAMP32))))
+    )
+    assert not mask[big].any()
+
+
+@needs_native
+@pytest.mark.parametrize("need_grad", [True, False])
+def test_round_trip_moments_match_the_pytorch_ops(one_thread, need_grad):
+    """Saturating and non-saturating samples, K = 100, an odd element count (loop tails)."""
+    if not native.library().skimo_simd():
+        pytest.skip("this build has no AVX-512 round trip (PyTorch ops are used instead)")
+    g = torch.Generator().manual_seed(3)
+    p, k = 3001, 100
+    loc = (torch.rand(p, generator=g) * 2 - 1) * 5
+    scale = torch.rand(p, generator=g) * 3 + 0.01
+    noise = torch.randn(k, p, generator=g)
+    center = loc + 0.1 * torch.randn(p, generator=g)
+    got = native.try_round_trip_moments(loc, scale, noise, center, need_grad)
+    ref = _rt_moments_torch(loc, scale, noise, center)
+    assert got is not None and got.shape == (6 if need_grad else 2, p)
+    # per-sample differences are tanh/atanh roundings, amplified near saturation
+    torch.testing.assert_close(got, ref[: got.shape[0]], atol=2e-3, rtol=1e-3)
+    assert float((got - ref[: got.shape[0]]).abs().mean()) < 2e-5
+    if need_grad:
+        assert torch.equal(got[2], ref[2])  # the same samples clamp
+        assert float(got[2].min()) < 0.9  # some of them did
+
+
+@needs_native
+def test_round_trip_moments_fall_back_where_the_kernel_does_not_apply(monkeypatch):
+    from skimo_cli.engine.distributions import TanhNormal, sample_moments
+
+    g = torch.Generator().manual_seed(4)
+    loc, scale = torch.randn(40, 10, generator=g), torch.rand(40, 10, generator=g) + 0.1
+    noise = torch.randn(7, 40, 10, generator=g)
+    assert native.try_round_trip_moments(loc.double(), scale.double(), noise.double(),
+                                         loc.double(), True) is None  # fmt: skip
+    assert native.try_round_trip_moments(loc.T, scale.T, noise.transpose(1, 2), loc.T, True) is None
+    assert native.try_round_trip_moments(loc, scale, noise[:, :20], loc, True) is None  # shapes
+    if native.library().skimo_simd():
+        assert native.try_round_trip_moments(loc, scale, noise, loc, True) is not None
+    monkeypatch.setattr(native.library(), "skimo_simd", lambda: 0)  # a build without AVX-512
+    assert native.try_round_trip_moments(loc, scale, noise, loc, True) is None
+    monkeypatch.undo()
+
+    # and the autograd function gives the same moments and gradients either way
+    def moments_and_grads():
+        lo, sc = loc.clone().requires_grad_(), scale.clone().requires_grad_()
+        m = sample_moments(TanhNormal(lo, sc), noise)
+        grads = torch.autograd.grad((m.m1 * 1.3 + m.m2 * 0.7).sum(), [lo, sc])
+        return (m.m1.detach(), m.m2.detach(), *grads)
+
+    with_kernel = moments_and_grads()
+    monkeypatch.setattr(native, "try_round_trip_moments", lambda *a, **k: None)
+    without = moments_and_grads()
+    for a, b in zip(with_kernel, without, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)

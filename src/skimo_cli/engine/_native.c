@@ -5,7 +5,9 @@
  * These loops do each in one pass (LayerNorm: two, the second from L2): AVX-512 intrinsics
  * when the build targets it (-march=native on such a CPU), otherwise plain loops the compiler
  * vectorises. Every kernel works on float32 with the innermost dimension contiguous; the outer
- * dimensions take element strides, so a view of a bigger buffer can be passed as is.
+ * dimensions take element strides, so a view of a bigger buffer can be passed as is. The
+ * Monte-Carlo KL's round trip (tanh, clamp, atanh and six moments over K samples: ~20 PyTorch
+ * passes over [K, ..., D]) is one pass here too (AVX-512 only: its plain loop calls libm).
  *
  * expm1 below: Cody-Waite range reduction v = k ln2 + r, |r| <= ln2/2, e^r - 1 = r + r^2 P(r)
  * with P of degree 4 (fitted here to a relative error of 3e-8 on that interval), and
@@ -201,4 +203,183 @@ void skimo_elu_grad(const float *g, const float *out, float *dst, long n) {
         float m = o < 0.0f ? o : 0.0f;
         dst[j] = g[j] * m + g[j];
     }
+}
+
+/* ---------------------------------------------------------------------------------------------
+ * Moments of the Monte-Carlo KL's round-tripped samples (distributions._RoundTripMoments).
+ *
+ * For each element i < p and sample k < K: eps = noise[k, i], x = loc[i] + scale[i] * eps,
+ * y = tanh(x), mask = [|y| <= RT_CLAMP], x' = atanh(clamp(y, +-RT_CLAMP)), d = x' - center[i];
+ * out[0] = E d, out[1] = E d^2 and, with need_grad, out[2] = E mask, out[3] = E mask*eps,
+ * out[4] = E mask*d, out[5] = E mask*eps*d (rows of p floats; E = mean over the K samples).
+ *
+ * The round trip is done literally in float32, as PyTorch's ops do it: tanh saturates to
+ * +-1 (then clamps to RT_CLAMP, the largest float below 1, as float(0.99999997) is) and the
+ * atanh of the clamped value carries the float rounding. tanh(x) = e / (e + 2) with
+ * e = expm1(2|x|) (error a few 1e-8 relative near 0, far below an ulp near saturation, where
+ * the rounding decides the clamp); atanh(a) = log1p(2a + 2a * a / (1 - a)) / 2 with log1p from
+ * log(w), w = 1 + u rounded, plus the correction (u - (w - 1)) / w, and
+ * log(2^e m) = e ln2 + f - s (f - R(s^2)), f = m - 1 exact, s = f / (2 + f), R the series of
+ * 2 atanh(s) - 2 s (exact rational coefficients; truncation below 1e-9 relative for m in
+ * [sqrt(1/2), sqrt(2))). Tests compare every moment with the PyTorch ops on saturating and
+ * non-saturating inputs. Samples go in tiles of RT_TILE elements, so the six accumulator rows
+ * of a tile stay in L1 while all K noise rows stream through.
+ */
+#define RT_TILE 512
+#define RT_CLAMP 0.99999994f
+
+#ifdef __AVX512F__
+static inline __m512 recip_512(__m512 q) { /* 1 / q: estimate + one Newton step (~1 ulp) */
+    __m512 inv = _mm512_rcp14_ps(q);
+    return _mm512_mul_ps(inv, _mm512_fnmadd_ps(q, inv, _mm512_set1_ps(2.0f)));
+}
+
+/* log1p(u) for finite u >= 0 */
+static inline __m512 log1p_512(__m512 u) {
+    const __m512 one = _mm512_set1_ps(1.0f);
+    __m512 w = _mm512_add_ps(one, u);
+    __m512 corr = _mm512_mul_ps(_mm512_sub_ps(u, _mm512_sub_ps(w, one)), recip_512(w));
+    __m512 e = _mm512_getexp_ps(w);
+    __m512 m = _mm512_getmant_ps(w, _MM_MANT_NORM_1_2, _MM_MANT_SIGN_zero); /* [1, 2) */
+    __mmask16 big = _mm512_cmp_ps_mask(m, _mm512_set1_ps(1.41421356f), _CMP_GT_OQ);
+    m = _mm512_mask_mul_ps(m, big, m, _mm512_set1_ps(0.5f));
+    e = _mm512_mask_add_ps(e, big, e, one);
+    __m512 f = _mm512_sub_ps(m, one);
+    __m512 s = _mm512_mul_ps(f, recip_512(_mm512_add_ps(f, _mm512_set1_ps(2.0f))));
+    __m512 z = _mm512_mul_ps(s, s);
+    __m512 r = _mm512_set1_ps(2.0f / 9.0f);
+    r = _mm512_fmadd_ps(r, z, _mm512_set1_ps(2.0f / 7.0f));
+    r = _mm512_fmadd_ps(r, z, _mm512_set1_ps(2.0f / 5.0f));
+    r = _mm512_fmadd_ps(r, z, _mm512_set1_ps(2.0f / 3.0f));
+    r = _mm512_mul_ps(r, z);                                    /* R(s^2) */
+    __m512 logm = _mm512_fnmadd_ps(s, _mm512_sub_ps(f, r), f);  /* f - s (f - R) */
+    __m512 lo = _mm512_fmadd_ps(e, _mm512_set1_ps(LN2_LO), corr);
+    return _mm512_fmadd_ps(e, _mm512_set1_ps(LN2_HI), _mm512_add_ps(logm, lo));
+}
+
+/* atanh(clamp(tanh(x), +-RT_CLAMP)) and the mask [|tanh x| <= RT_CLAMP] */
+static inline __m512 round_trip_512(__m512 x, __mmask16 *inside) {
+    const __m512 sign = _mm512_set1_ps(-0.0f);
+    __m512 ax = _mm512_min_ps(_mm512_set1_ps(20.0f), _mm512_andnot_ps(sign, x));
+    __m512 e = expm1_512(_mm512_add_ps(ax, ax));
+    __m512 inv = recip_512(_mm512_add_ps(e, _mm512_set1_ps(2.0f)));
+    /* |tanh x| = e / (e + 2) below 1; 1 - 2 / (e + 2) from 1 on, exact to well below an ulp
+     * where |tanh x| nears 1 (e + 2 there carries a rounding of e's size) */
+    __mmask16 big = _mm512_cmp_ps_mask(ax, _mm512_set1_ps(1.0f), _CMP_GE_OQ);
+    __m512 a = _mm512_mask_blend_ps(big, _mm512_mul_ps(e, inv),
+                                    _mm512_fnmadd_ps(_mm512_set1_ps(2.0f), inv, _mm512_set1_ps(1.0f)));
+    *inside = _mm512_cmp_ps_mask(a, _mm512_set1_ps(RT_CLAMP), _CMP_LE_OQ);
+    a = _mm512_min_ps(a, _mm512_set1_ps(RT_CLAMP));
+    __m512 t = _mm512_add_ps(a, a);
+    __m512 oma = _mm512_sub_ps(_mm512_set1_ps(1.0f), a);
+    __m512 u = _mm512_fmadd_ps(_mm512_mul_ps(t, a), recip_512(oma), t); /* 2a / (1 - a) */
+    __m512 h = _mm512_mul_ps(_mm512_set1_ps(0.5f), log1p_512(u));
+    return _mm512_or_ps(h, _mm512_and_ps(sign, x)); /* sign of x */
+}
+#else
+#include <math.h>
+#endif
+
+#ifdef __AVX512F__
+/* One sample of 16 elements into the six register accumulators acc[0..5]. */
+static inline __attribute__((always_inline)) void rt_step(__m512 eps, __m512 lc, __m512 sc,
+                                                          __m512 ct, __m512 *acc, int need_grad) {
+    __mmask16 inside;
+    __m512 d = _mm512_sub_ps(round_trip_512(_mm512_fmadd_ps(sc, eps, lc), &inside), ct);
+    acc[0] = _mm512_add_ps(acc[0], d);
+    acc[1] = _mm512_fmadd_ps(d, d, acc[1]);
+    if (need_grad) {
+        acc[2] = _mm512_mask_add_ps(acc[2], inside, acc[2], _mm512_set1_ps(1.0f));
+        acc[3] = _mm512_mask_add_ps(acc[3], inside, acc[3], eps);
+        acc[4] = _mm512_mask_add_ps(acc[4], inside, acc[4], d);
+        acc[5] = _mm512_mask3_fmadd_ps(eps, d, acc[5], inside);
+    }
+}
+
+#define RT_SAMPLES 8
+
+/* One tile of tw <= RT_TILE elements: per 16 elements, RT_SAMPLES samples at a time go into
+ * register accumulators (the noise rows stream: RT_SAMPLES sequential reads), which are then
+ * added to the tile's accumulator rows in acc (L1). */
+static inline __attribute__((always_inline)) void rt_tile(
+    const float *loc, const float *scale, const float *noise, const float *center, long k,
+    long p, float *out, long i0, long tw, int need_grad) {
+    float acc[6][RT_TILE];
+    const int rows = need_grad ? 6 : 2;
+    for (int r = 0; r < rows; r++) memset(acc[r], 0, (size_t)tw * sizeof(float));
+    for (long s0 = 0; s0 < k; s0 += RT_SAMPLES) {
+        long s1 = k - s0 < RT_SAMPLES ? k : s0 + RT_SAMPLES;
+        for (long j = 0; j < tw; j += 16) {
+            __mmask16 mk = tail_mask(tw - j);
+            long i = i0 + j;
+            __m512 a[6];
+            for (int r = 0; r < rows; r++) a[r] = _mm512_maskz_loadu_ps(mk, acc[r] + j);
+            __m512 lc = _mm512_maskz_loadu_ps(mk, loc + i);
+            __m512 sc = _mm512_maskz_loadu_ps(mk, scale + i);
+            __m512 ct = _mm512_maskz_loadu_ps(mk, center + i);
+            for (long s = s0; s < s1; s++)
+                rt_step(_mm512_maskz_loadu_ps(mk, noise + s * p + i), lc, sc, ct, a, need_grad);
+            for (int r = 0; r < rows; r++) _mm512_mask_storeu_ps(acc[r] + j, mk, a[r]);
+        }
+    }
+    const __m512 kv = _mm512_set1_ps((float)k);
+    for (int r = 0; r < rows; r++) {
+        for (long j = 0; j < tw; j += 16) {
+            __mmask16 mk = tail_mask(tw - j);
+            __m512 v = _mm512_div_ps(_mm512_maskz_loadu_ps(mk, acc[r] + j), kv);
+            _mm512_mask_storeu_ps(out + r * p + i0 + j, mk, v);
+        }
+    }
+}
+#endif
+
+void skimo_rt_moments(const float *loc, const float *scale, const float *noise,
+                      const float *center, long k, long p, float *out, int need_grad) {
+#ifdef __AVX512F__
+    for (long i0 = 0; i0 < p; i0 += RT_TILE) {
+        long tw = p - i0 < RT_TILE ? p - i0 : RT_TILE;
+        if (need_grad)
+            rt_tile(loc, scale, noise, center, k, p, out, i0, tw, 1);
+        else
+            rt_tile(loc, scale, noise, center, k, p, out, i0, tw, 0);
+    }
+#else
+    const int rows = need_grad ? 6 : 2;
+    for (long i0 = 0; i0 < p; i0 += RT_TILE) {
+        long tw = p - i0 < RT_TILE ? p - i0 : RT_TILE;
+        for (int r = 0; r < rows; r++) memset(out + r * p + i0, 0, (size_t)tw * sizeof(float));
+        for (long s = 0; s < k; s++) {
+            const float *ns = noise + s * p + i0;
+            for (long j = 0; j < tw; j++) {
+                long i = i0 + j;
+                float eps = ns[j];
+                float y = tanhf(loc[i] + scale[i] * eps);
+                float in = fabsf(y) <= RT_CLAMP ? 1.0f : 0.0f;
+                y = y > RT_CLAMP ? RT_CLAMP : (y < -RT_CLAMP ? -RT_CLAMP : y);
+                float d = atanhf(y) - center[i];
+                out[i] += d;
+                out[p + i] += d * d;
+                if (need_grad) {
+                    out[2 * p + i] += in;
+                    out[3 * p + i] += in * eps;
+                    out[4 * p + i] += in * d;
+                    out[5 * p + i] += in * eps * d;
+                }
+            }
+        }
+        for (int r = 0; r < rows; r++) {
+            float *o = out + r * p + i0;
+            for (long j = 0; j < tw; j++) o[j] /= (float)k;
+        }
+    }
+#endif
+}
+
+/* 1 when this build has the AVX-512 kernels (the plain loops above call libm per value). */
+int skimo_simd(void) {
+#ifdef __AVX512F__
+    return 1;
+#else
+    return 0;
+#endif
 }

@@ -23,7 +23,9 @@ identities:
    :func:`sample_moments` computes them in one pass over the [K, ..., D] samples with a custom
    autograd function whose backward is exact (pathwise through x' = mu + s*eps where the clamp
    is inactive, zero where it is active, as autograd's clamp backward). Nothing of size
-   [K, ..., D] is kept for backward.
+   [K, ..., D] is kept for backward. On CPUs with AVX-512 that pass is one native kernel
+   (``native.try_round_trip_moments``: the same float32 round trip, its tanh and atanh within
+   ~2 ulp, the clamp decisions those of a correctly rounded tanh); elsewhere PyTorch ops.
 
 The pre-training loss draws *one* [K, ..., D] noise tensor for the skill posterior q and uses
 its moments for both KLs that sample from q (KL(q || N(0, I)) and KL(sg q || prior)); see
@@ -38,6 +40,8 @@ from typing import NamedTuple
 
 import torch
 from torch import Tensor
+
+from skimo_cli.engine import native
 
 ATANH_CLAMP = 0.99999997
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -167,6 +171,11 @@ class _RoundTripMoments(torch.autograd.Function):
     def forward(ctx, loc: Tensor, scale: Tensor, noise: Tensor, center: Tensor):  # type: ignore[override]
         need_grad = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
         k = noise.shape[0]
+        stats = native.try_round_trip_moments(loc, scale, noise, center, need_grad)
+        if stats is not None:  # one native pass (engine/native.py), same quantities
+            if need_grad:
+                ctx.save_for_backward(*stats[2:])
+            return stats[0], stats[1]
         lo, hi = torch.aminmax(noise)
         bound = loc.abs() + scale * torch.maximum(-lo, hi)
         masked = bool(bound.max() >= _SAFE_ABS_X) if bound.numel() else False

@@ -2,7 +2,9 @@
 
 Why: at the planner's sizes (feature-major [128, 512] activations, ~27 M ELU values per Maze
 plan) eager PyTorch spends about as long on ELU (exp, -1, clamp: three passes) and LayerNorm +
-tanh (seven ops) as on a third of the matmuls. ``_native.c`` does each in one vectorised pass.
+tanh (seven ops) as on a third of the matmuls. ``_native.c`` does each in one vectorised pass,
+and the Monte-Carlo KL's round trip over its 100 samples (``distributions._RoundTripMoments``,
+~20 ops over [K, ..., D] in PyTorch) as well.
 
 How: the first call compiles ``_native.c`` with the system C compiler (``$SKIMO_NATIVE_CC``,
 else ``$CC``, else ``cc`` / ``gcc`` / ``clang`` on PATH) for this CPU (``-march=native``) into
@@ -48,6 +50,7 @@ _BASE_FLAGS = [
     "-fopenmp-simd",
 ]
 _X86_FLAGS = ["-march=native", "-mprefer-vector-width=512"]
+ATANH_CLAMP32 = 0.99999994  # float32(0.99999997), the clamp of the MC-KL round trip
 
 _lib: ctypes.CDLL | None = None
 _status: str | None = None  # None: not tried yet
@@ -125,6 +128,11 @@ def _bind(lib: ctypes.CDLL) -> None:
     lib.skimo_elu_out.restype = None
     lib.skimo_elu_grad.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_long]
     lib.skimo_elu_grad.restype = None
+    lib.skimo_rt_moments.argtypes = (
+        [ctypes.c_void_p] * 4 + [ctypes.c_long] * 2 + [ctypes.c_void_p, ctypes.c_int]
+    )
+    lib.skimo_rt_moments.restype = None
+    lib.skimo_simd.argtypes, lib.skimo_simd.restype = [], ctypes.c_int
 
 
 def _self_check(lib: ctypes.CDLL) -> str | None:
@@ -142,6 +150,17 @@ def _self_check(lib: ctypes.CDLL) -> str | None:
     ref = torch.tanh(y * w[:, None] / y.square().sum(0).sqrt() + b[:, None])
     if not torch.allclose(out, ref, rtol=2e-6, atol=4e-7):
         return f"LayerNorm + tanh differs from PyTorch by {float((out - ref).abs().max()):.3g}"
+    # the MC-KL round trip: 3 samples of 37 values, two of them saturating
+    loc = torch.linspace(-4.0, 4.0, 37)
+    noise = torch.stack([torch.linspace(-1.0, 1.0, 37), torch.zeros(37), torch.full((37,), 3.0)])
+    scale, stats = torch.full((37,), 2.0), torch.empty(6, 37)
+    lib.skimo_rt_moments(loc.data_ptr(), scale.data_ptr(), noise.data_ptr(), loc.data_ptr(),
+                         3, 37, stats.data_ptr(), 1)  # fmt: skip
+    y = torch.tanh(loc + scale * noise)
+    d = torch.atanh(y.clamp(-ATANH_CLAMP32, ATANH_CLAMP32)) - loc
+    ref = torch.stack([d.mean(0), d.square().mean(0), (y.abs() <= ATANH_CLAMP32).float().mean(0)])
+    if not torch.allclose(stats[:3], ref, rtol=1e-4, atol=1e-4):
+        return f"the MC-KL round trip differs from PyTorch by {float((stats[:3] - ref).abs().max()):.3g}"
     return None
 
 
@@ -380,4 +399,35 @@ def ln_tanh_(y: Tensor, w: Tensor, b: Tensor, eps: float, out: Tensor) -> Tensor
     """
     if not try_ln_tanh(y, w, b, eps, out):
         _torch_ln_tanh(y, w.view(y.shape[:-1]), b.view(y.shape[:-1]), eps, out)
+    return out
+
+
+def try_round_trip_moments(
+    loc: Tensor, scale: Tensor, noise: Tensor, center: Tensor, need_grad: bool
+) -> Tensor | None:
+    """The moments of the Monte-Carlo KL's round-tripped samples in one native pass.
+
+    loc, scale, center [P...], noise [K, P...] (float32, CPU, contiguous): with
+    x = loc + scale * noise_k, x' = atanh(clamp(tanh(x), +-0.99999997)), d = x' - center and
+    mask = [|tanh x| <= 0.99999997], returns [6, P...] = means over k of (d, d^2, mask,
+    mask*noise, mask*d, mask*noise*d), or only the first two rows without ``need_grad``
+    (``distributions._RoundTripMoments``). None (nothing computed) when the kernel does not
+    apply: no library, a build without AVX-512 (its plain loops call libm per value and lose
+    to PyTorch's vectorised ops), or other tensors. Single-threaded, and used whatever torch's
+    thread count: on the MC-KL's sizes it beats PyTorch's ops on two threads as well
+    (benchmarks/native.py).
+    """
+    lib = library()
+    if lib is None or not lib.skimo_simd():
+        return None
+    if not all(_flat(t) for t in (loc, scale, noise, center)):
+        return None
+    if not (loc.shape == scale.shape == center.shape == noise.shape[1:]) or noise.dim() < 2:
+        return None
+    p = loc.numel()
+    out = loc.new_empty(6 if need_grad else 2, *loc.shape)
+    lib.skimo_rt_moments(
+        loc.data_ptr(), scale.data_ptr(), noise.data_ptr(), center.data_ptr(),
+        noise.shape[0], p, out.data_ptr(), int(need_grad),
+    )  # fmt: skip
     return out
