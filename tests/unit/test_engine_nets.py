@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -205,6 +206,52 @@ def test_critic_heads_match_a_per_head_reference_and_init() -> None:
     out2 = critic(x)
     torch.testing.assert_close(out2[0], out[0])
     assert not torch.allclose(out2[1], out[1])
+
+
+@pytest.mark.parametrize("native_on", [True, False])
+@pytest.mark.parametrize("frozen", [False, True])
+def test_critic_input_block_forward_and_gradients_match_autograd(
+    native_on: bool, frozen: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The fused input block (one native pass, or its PyTorch formulas) against autograd
+    through matmul -> layer_norm -> affine -> tanh, in float32 (the kernel: u a multiple of 16)
+    against a float64 reference; ``frozen``: parameters without grad (the actor's detached
+    call), only the input gradient."""
+    from skimo_cli.engine import native
+
+    if not native_on:
+        monkeypatch.setenv("SKIMO_NATIVE", "0")
+    native.reset()
+    try:
+        critic = Critic(12, 32, 4, 2, "elu", generator=gen(7))
+        with torch.no_grad():  # non-trivial LayerNorm parameters
+            critic.ln_weight.normal_(1.0, 0.3, generator=gen(8))
+            critic.ln_bias.normal_(0.0, 0.3, generator=gen(9))
+            critic.first.bias.normal_(0.0, 0.5, generator=gen(10))
+        critic.requires_grad_(not frozen)
+        x = torch.randn(300, 12, generator=gen(11), requires_grad=True)
+        up = torch.randn(2, 300, generator=gen(12))
+        wrt = [x] + ([] if frozen else list(critic.parameters()))
+        out = critic(x)
+        grads = torch.autograd.grad((out * up).sum(), wrt)
+        ref_critic = copy.deepcopy(critic).double()
+        x64 = x.detach().double().requires_grad_(True)
+        ref = ref_critic._plain(x64)
+        wrt64 = [x64] + ([] if frozen else list(ref_critic.parameters()))
+        ref_grads = torch.autograd.grad((ref * up.double()).sum(), wrt64)
+        if native_on and not native.status().startswith("on"):
+            pytest.skip(f"native kernels unavailable: {native.status()}")
+        torch.testing.assert_close(out.double(), ref, atol=2e-6, rtol=1e-5)
+        for a, b in zip(grads, ref_grads, strict=True):
+            torch.testing.assert_close(a.double(), b, atol=2e-5, rtol=1e-4)
+        # float64 runs the PyTorch formulas: equal to autograd to float64 rounding
+        out64 = ref_critic(x64)
+        torch.testing.assert_close(out64, ref, atol=1e-12, rtol=1e-10)
+        g64 = torch.autograd.grad((out64 * up.double()).sum(), wrt64)
+        for a, b in zip(g64, ref_grads, strict=True):
+            torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-8)
+    finally:
+        native.reset()
 
 
 # -- distributions ---------------------------------------------------------------------------

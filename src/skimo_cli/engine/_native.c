@@ -383,3 +383,121 @@ int skimo_simd(void) {
     return 0;
 #endif
 }
+
+/* ---------------------------------------------------------------------------------------------
+ * The Critic heads' input block, row-major (nets._CriticInput): for row r < m and head e < ne,
+ * v = y[r, e*u : (e+1)*u] + bias[e]  (y: the shared first matmul x @ [W_0 ... W_E-1], row
+ * stride ldy), LayerNorm over the u features (mean, biased variance, eps inside the sqrt, as
+ * F.layer_norm), then tanh(xhat * lnw[e] + lnb[e]) into out[e, r, :]. Saves xhat[e, r, :] and
+ * rstd[e, r] for the backward when xhat is not NULL. u must be a multiple of 16.
+ */
+#ifdef __AVX512F__
+#define V16(p) _mm512_loadu_ps(p)
+#endif
+
+void skimo_critic_in_fwd(const float *y, long ldy, long m, long ne, long u, const float *bias,
+                         const float *lnw, const float *lnb, float eps, float *out,
+                         float *xhat, float *rstd) {
+    for (long e = 0; e < ne; e++) {
+        const float *be = bias + e * u, *we = lnw + e * u, *bb = lnb + e * u;
+        for (long r = 0; r < m; r++) {
+            const float *yr = y + r * ldy + e * u;
+            float *orow = out + (e * m + r) * u;
+            float *xr = xhat ? xhat + (e * m + r) * u : 0;
+#ifdef __AVX512F__
+            __m512 s = _mm512_setzero_ps();
+            for (long j = 0; j < u; j += 16) s = _mm512_add_ps(s, _mm512_add_ps(V16(yr + j), V16(be + j)));
+            __m512 mean = _mm512_set1_ps(_mm512_reduce_add_ps(s) / (float)u);
+            __m512 q = _mm512_setzero_ps();
+            for (long j = 0; j < u; j += 16) {
+                __m512 c = _mm512_sub_ps(_mm512_add_ps(V16(yr + j), V16(be + j)), mean);
+                q = _mm512_fmadd_ps(c, c, q);
+            }
+            float rs = 1.0f / __builtin_sqrtf(_mm512_reduce_add_ps(q) / (float)u + eps);
+            __m512 rv = _mm512_set1_ps(rs);
+            for (long j = 0; j < u; j += 16) {
+                __m512 xh = _mm512_mul_ps(_mm512_sub_ps(_mm512_add_ps(V16(yr + j), V16(be + j)), mean), rv);
+                if (xr) _mm512_storeu_ps(xr + j, xh);
+                _mm512_storeu_ps(orow + j, tanh_512(_mm512_fmadd_ps(xh, V16(we + j), V16(bb + j))));
+            }
+#else
+            float s = 0.0f, q = 0.0f;
+            for (long j = 0; j < u; j++) s += yr[j] + be[j];
+            float mean = s / (float)u;
+            for (long j = 0; j < u; j++) {
+                float c = yr[j] + be[j] - mean;
+                q += c * c;
+            }
+            float rs = 1.0f / __builtin_sqrtf(q / (float)u + eps);
+            for (long j = 0; j < u; j++) {
+                float xh = (yr[j] + be[j] - mean) * rs;
+                if (xr) xr[j] = xh;
+                orow[j] = tanh_f(xh * we[j] + bb[j]);
+            }
+#endif
+            if (rstd) rstd[e * m + r] = rs;
+        }
+    }
+}
+
+/* Its backward: g, t (the output), xhat [ne, m, u], rstd [ne, m] ->
+ *   a = g (1 - t^2), gx = a lnw, gv = rstd (gx - mean_u gx - xhat mean_u(gx xhat))
+ * into gy[r, e*u : (e+1)*u] (row stride ldg), and the parameter gradients summed over rows:
+ * dbias[e] = sum_r gv, dlnw[e] = sum_r a xhat, dlnb[e] = sum_r a (all [ne, u], overwritten). */
+void skimo_critic_in_bwd(const float *g, const float *t, const float *xhat, const float *rstd,
+                         long m, long ne, long u, const float *lnw, float *gy, long ldg,
+                         float *dbias, float *dlnw, float *dlnb) {
+    memset(dbias, 0, (size_t)(ne * u) * sizeof(float));
+    memset(dlnw, 0, (size_t)(ne * u) * sizeof(float));
+    memset(dlnb, 0, (size_t)(ne * u) * sizeof(float));
+    for (long e = 0; e < ne; e++) {
+        const float *we = lnw + e * u;
+        float *db = dbias + e * u, *dw = dlnw + e * u, *dl = dlnb + e * u;
+        for (long r = 0; r < m; r++) {
+            long o = (e * m + r) * u;
+            const float *gr = g + o, *tr = t + o, *xr = xhat + o;
+            float *gyr = gy + r * ldg + e * u;
+            float rs = rstd[e * m + r];
+#ifdef __AVX512F__
+            __m512 s1 = _mm512_setzero_ps(), s2 = _mm512_setzero_ps();
+            for (long j = 0; j < u; j += 16) {
+                __m512 tv = V16(tr + j), xv = V16(xr + j);
+                __m512 a = _mm512_mul_ps(V16(gr + j), _mm512_fnmadd_ps(tv, tv, _mm512_set1_ps(1.0f)));
+                _mm512_storeu_ps(dw + j, _mm512_fmadd_ps(a, xv, V16(dw + j)));
+                _mm512_storeu_ps(dl + j, _mm512_add_ps(a, V16(dl + j)));
+                __m512 gx = _mm512_mul_ps(a, V16(we + j));
+                s1 = _mm512_add_ps(s1, gx);
+                s2 = _mm512_fmadd_ps(gx, xv, s2);
+            }
+            __m512 m1 = _mm512_set1_ps(_mm512_reduce_add_ps(s1) / (float)u);
+            __m512 m2 = _mm512_set1_ps(_mm512_reduce_add_ps(s2) / (float)u);
+            __m512 rv = _mm512_set1_ps(rs);
+            for (long j = 0; j < u; j += 16) {
+                __m512 tv = V16(tr + j), xv = V16(xr + j);
+                __m512 a = _mm512_mul_ps(V16(gr + j), _mm512_fnmadd_ps(tv, tv, _mm512_set1_ps(1.0f)));
+                __m512 gx = _mm512_mul_ps(a, V16(we + j));
+                __m512 gv = _mm512_mul_ps(rv, _mm512_sub_ps(_mm512_sub_ps(gx, m1), _mm512_mul_ps(xv, m2)));
+                _mm512_storeu_ps(gyr + j, gv);
+                _mm512_storeu_ps(db + j, _mm512_add_ps(gv, V16(db + j)));
+            }
+#else
+            float s1 = 0.0f, s2 = 0.0f;
+            for (long j = 0; j < u; j++) {
+                float a = gr[j] * (1.0f - tr[j] * tr[j]);
+                dw[j] += a * xr[j];
+                dl[j] += a;
+                float gx = a * we[j];
+                s1 += gx;
+                s2 += gx * xr[j];
+            }
+            float m1 = s1 / (float)u, m2 = s2 / (float)u;
+            for (long j = 0; j < u; j++) {
+                float a = gr[j] * (1.0f - tr[j] * tr[j]);
+                float gv = rs * (a * we[j] - m1 - xr[j] * m2);
+                gyr[j] = gv;
+                db[j] += gv;
+            }
+#endif
+        }
+    }
+}

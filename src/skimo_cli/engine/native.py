@@ -133,6 +133,16 @@ def _bind(lib: ctypes.CDLL) -> None:
     )
     lib.skimo_rt_moments.restype = None
     lib.skimo_simd.argtypes, lib.skimo_simd.restype = [], ctypes.c_int
+    lib.skimo_critic_in_fwd.argtypes = (
+        [ctypes.c_void_p] + [ctypes.c_long] * 4 + [ctypes.c_void_p] * 3 + [ctypes.c_float]
+        + [ctypes.c_void_p] * 3
+    )  # fmt: skip
+    lib.skimo_critic_in_fwd.restype = None
+    lib.skimo_critic_in_bwd.argtypes = (
+        [ctypes.c_void_p] * 4 + [ctypes.c_long] * 3 + [ctypes.c_void_p] * 2 + [ctypes.c_long]
+        + [ctypes.c_void_p] * 3
+    )  # fmt: skip
+    lib.skimo_critic_in_bwd.restype = None
 
 
 def _self_check(lib: ctypes.CDLL) -> str | None:
@@ -431,3 +441,52 @@ def try_round_trip_moments(
         noise.shape[0], p, out.data_ptr(), int(need_grad),
     )  # fmt: skip
     return out
+
+
+def _critic_in_ok(lib: ctypes.CDLL | None, u: int, *tensors: Tensor) -> bool:
+    return lib is not None and u % 16 == 0 and all(_flat(t) for t in tensors)
+
+
+def try_critic_in_fwd(
+    y: Tensor, bias: Tensor, lnw: Tensor, lnb: Tensor, eps: float, out: Tensor,
+    xhat: Tensor | None, rstd: Tensor | None,
+) -> bool:  # fmt: skip
+    """The Critic heads' input block (``nets._CriticInput``) in one native pass per row.
+
+    y [M, E*u] (the shared first matmul), bias / lnw / lnb [E, u]: out [E, M, u] =
+    tanh(LayerNorm(y[:, e] + bias[e]) * lnw[e] + lnb[e]); xhat [E, M, u] and rstd [E, M] (for
+    the backward) are written when given. False (nothing written) when the kernel does not
+    apply (no library, tensors other than contiguous float32 CPU ones, u not a multiple of 16).
+    Single-threaded and used whatever torch's thread count: one pass instead of ~10 PyTorch
+    ops, it won on two threads as well (Maze downstream update, 2 threads: 97 vs 103 ms).
+    """
+    lib = library()
+    e, m, u = out.shape
+    extra = [t for t in (xhat, rstd) if t is not None]
+    if not _critic_in_ok(lib, u, y, bias, lnw, lnb, out, *extra):
+        return False
+    assert lib is not None
+    lib.skimo_critic_in_fwd(
+        y.data_ptr(), y.stride(0), m, e, u, bias.data_ptr(), lnw.data_ptr(), lnb.data_ptr(),
+        float(eps), out.data_ptr(), 0 if xhat is None else xhat.data_ptr(),
+        0 if rstd is None else rstd.data_ptr(),
+    )  # fmt: skip
+    return True
+
+
+def try_critic_in_bwd(
+    g: Tensor, t: Tensor, xhat: Tensor, rstd: Tensor, lnw: Tensor, gy: Tensor,
+    dbias: Tensor, dlnw: Tensor, dlnb: Tensor,
+) -> bool:  # fmt: skip
+    """Backward of :func:`try_critic_in_fwd`: g, t, xhat [E, M, u], rstd [E, M], lnw [E, u] ->
+    gy [M, E*u] (the gradient of y) and dbias, dlnw, dlnb [E, u]. False when not applicable."""
+    lib = library()
+    e, m, u = g.shape
+    if not _critic_in_ok(lib, u, g, t, xhat, rstd, lnw, gy, dbias, dlnw, dlnb):
+        return False
+    assert lib is not None
+    lib.skimo_critic_in_bwd(
+        g.data_ptr(), t.data_ptr(), xhat.data_ptr(), rstd.data_ptr(), m, e, u, lnw.data_ptr(),
+        gy.data_ptr(), gy.stride(0), dbias.data_ptr(), dlnw.data_ptr(), dlnb.data_ptr(),
+    )  # fmt: skip
+    return True

@@ -413,6 +413,75 @@ class EnsembleLinear(nn.Module):
         return torch.baddbmm(self.bias, x, self.weight)
 
 
+LN_EPS = 1e-5  # nn.functional.layer_norm's default epsilon
+
+
+class _CriticInput(torch.autograd.Function):
+    """The Critic heads' input block: tanh(LayerNorm(x @ W_e + b_e) * ln_w_e + ln_b_e), all heads.
+
+    forward(x [M, in], weight [E, in, u], bias [E, 1, u], ln_w [E, 1, u], ln_b [E, 1, u])
+    -> [E, M, u]. One [M, in] x [in, E*u] matmul for every head (the input is shared), then
+    bias, LayerNorm (biased variance, eps 1e-5 inside the square root, as
+    ``F.layer_norm``), affine and tanh per row in one native pass (``native.try_critic_in_fwd``)
+    or the same formulas in PyTorch ops. The backward recovers tanh' from the output and
+    applies the LayerNorm backward from the saved xhat and 1/std: one pass per row instead of
+    autograd's ~10 ops over [E, M, u], and gradients only for the inputs that need them.
+    """
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, ln_w, ln_b):  # type: ignore[override]
+        e, d_in, u = weight.shape
+        m = x.shape[0]
+        w_cat = weight.permute(1, 0, 2).reshape(d_in, e * u)
+        y = torch.mm(x, w_cat)  # [M, E*u]
+        need_grad = any(ctx.needs_input_grad)
+        out = y.new_empty(e, m, u)
+        xhat = y.new_empty(e, m, u) if need_grad else None
+        rstd = y.new_empty(e, m) if need_grad else None
+        b2, w2, lb2 = (t.reshape(e, u).contiguous() for t in (bias, ln_w, ln_b))
+        if not native.try_critic_in_fwd(y, b2, w2, lb2, LN_EPS, out, xhat, rstd):
+            v = y.view(m, e, u).permute(1, 0, 2) + bias  # [E, M, u]
+            mean = v.mean(-1, keepdim=True)
+            c = v - mean
+            r = torch.rsqrt(c.square().mean(-1, keepdim=True) + LN_EPS)
+            xh = c * r
+            torch.tanh(torch.addcmul(ln_b, xh, ln_w), out=out)
+            if need_grad:
+                xhat.copy_(xh)
+                rstd.copy_(r.squeeze(-1))
+        if need_grad:
+            ctx.save_for_backward(x, w_cat, out, xhat, rstd, w2)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        x, w_cat, t, xhat, rstd, lnw = ctx.saved_tensors
+        e, m, u = t.shape
+        need = ctx.needs_input_grad
+        g = grad.contiguous()
+        gy = g.new_empty(m, e * u)
+        db, dlw, dlb = (g.new_empty(e, u) for _ in range(3))
+        if not native.try_critic_in_bwd(g, t, xhat, rstd, lnw, gy, db, dlw, dlb):
+            a = g * (1.0 - t.square())  # through tanh, from its output
+            dlw.copy_((a * xhat).sum(1))
+            dlb.copy_(a.sum(1))
+            gx = a * lnw[:, None]
+            gv = rstd[..., None] * (
+                gx - gx.mean(-1, keepdim=True) - xhat * (gx * xhat).mean(-1, keepdim=True)
+            )
+            db.copy_(gv.sum(1))
+            gy.view(m, e, u).copy_(gv.permute(1, 0, 2))
+        gx_in = torch.mm(gy, w_cat.T) if need[0] else None
+        gw = torch.mm(x.T, gy).view(-1, e, u).permute(1, 0, 2) if need[1] else None
+        return (
+            gx_in,
+            gw,
+            db.view(e, 1, u) if need[2] else None,
+            dlw.view(e, 1, u) if need[3] else None,
+            dlb.view(e, 1, u) if need[4] else None,
+        )
+
+
 class Critic(nn.Module):
     """E independent Critic heads (algorithm.md §1.1): R = Critic(E=1), twin Q = Critic(E=2).
 
@@ -456,13 +525,25 @@ class Critic(nn.Module):
         """x [..., in] -> [E, ...] (one scalar per head)."""
         lead = x.shape[:-1]
         x2 = x.reshape(-1, x.shape[-1])
-        e, u = self.num_heads, self.hidden_dim
-        w = self.first.weight.permute(1, 0, 2).reshape(x2.shape[-1], e * u)
-        h = (x2 @ w).view(-1, e, u).permute(1, 0, 2) + self.first.bias  # [E, M, u]
-        h = nn.functional.layer_norm(h, (u,)) * self.ln_weight + self.ln_bias
-        h = torch.tanh(h)
+        e = self.num_heads
+        h = _CriticInput.apply(
+            x2, self.first.weight, self.first.bias, self.ln_weight, self.ln_bias
+        )  # [E, M, u]
         for i, layer in enumerate(self.layers):
             h = layer(h)
             if i < len(self.layers) - 1:
                 h = self.act(h)
         return h.squeeze(-1).view(e, *lead)
+
+    def _plain(self, x: Tensor) -> Tensor:
+        """Plain-autograd reference of :meth:`forward` (tests)."""
+        lead = x.shape[:-1]
+        x2 = x.reshape(-1, x.shape[-1])
+        h = torch.matmul(x2, self.first.weight) + self.first.bias  # [E, M, u]
+        h = nn.functional.layer_norm(h, (self.hidden_dim,)) * self.ln_weight + self.ln_bias
+        h = torch.tanh(h)
+        for i, layer in enumerate(self.layers):
+            h = layer(h)
+            if i < len(self.layers) - 1:
+                h = self.act(h)
+        return h.squeeze(-1).view(self.num_heads, *lead)
