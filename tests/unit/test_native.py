@@ -25,6 +25,7 @@ def fresh_native(monkeypatch, tmp_path):
     """A private cache folder and a forgotten library; the process's state comes back after."""
     saved = (native._lib, native._status)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    monkeypatch.delenv(native.ENV_SWITCH, raising=False)  # the tests set it where they need it
     native.reset()
     yield tmp_path / "cache" / "skimo" / "native"
     native._lib, native._status = saved
@@ -435,3 +436,17 @@ def test_round_trip_moments_fall_back_where_the_kernel_does_not_apply(monkeypatc
     without = moments_and_grads()
     for a, b in zip(with_kernel, without, strict=True):
         torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("n", [128, 37])  # full vectors; a masked tail
+def test_bias_elu_in_place(one_thread, n):
+    g = torch.Generator().manual_seed(6)
+    y = torch.randn(2, 50, n, generator=g) * 3
+    bias = torch.randn(2, 1, n, generator=g)
+    ref = F.elu(y.double() + bias.double())
+    out = native.bias_elu_(y, bias)
+    assert out is y  # in place
+    # the PyTorch fallback (SKIMO_NATIVE=0) is clamp(x, 0, e^x - 1): 6e-8 absolute near 0
+    torch.testing.assert_close(out.double(), ref, atol=1e-7, rtol=1e-6)
+    if native.library() is not None:
+        _assert_ulps(out.flatten(), ref.flatten(), 4.0)

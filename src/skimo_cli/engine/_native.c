@@ -395,32 +395,55 @@ int skimo_simd(void) {
 #define V16(p) _mm512_loadu_ps(p)
 #endif
 
+#define CR_ROWS 8 /* rows per block: independent reductions, so their latencies overlap */
+
 void skimo_critic_in_fwd(const float *y, long ldy, long m, long ne, long u, const float *bias,
                          const float *lnw, const float *lnb, float eps, float *out,
                          float *xhat, float *rstd) {
     for (long e = 0; e < ne; e++) {
         const float *be = bias + e * u, *we = lnw + e * u, *bb = lnb + e * u;
+#ifdef __AVX512F__
+        for (long r0 = 0; r0 < m; r0 += CR_ROWS) {
+            long nr = m - r0 < CR_ROWS ? m - r0 : CR_ROWS;
+            const float *yr[CR_ROWS];
+            /* rows past the end repeat the last one (computed, never stored) */
+            for (int i = 0; i < CR_ROWS; i++) yr[i] = y + (r0 + (i < nr ? i : nr - 1)) * ldy + e * u;
+            __m512 acc[CR_ROWS];
+            float mean[CR_ROWS], rs[CR_ROWS];
+            for (int i = 0; i < CR_ROWS; i++) acc[i] = _mm512_setzero_ps();
+            for (long j = 0; j < u; j += 16) {
+                __m512 bj = V16(be + j);
+                for (int i = 0; i < CR_ROWS; i++) acc[i] = _mm512_add_ps(acc[i], _mm512_add_ps(V16(yr[i] + j), bj));
+            }
+            for (int i = 0; i < CR_ROWS; i++) {
+                mean[i] = _mm512_reduce_add_ps(acc[i]) / (float)u;
+                acc[i] = _mm512_setzero_ps();
+            }
+            for (long j = 0; j < u; j += 16) {
+                __m512 bj = V16(be + j);
+                for (int i = 0; i < CR_ROWS; i++) {
+                    __m512 c = _mm512_sub_ps(_mm512_add_ps(V16(yr[i] + j), bj), _mm512_set1_ps(mean[i]));
+                    acc[i] = _mm512_fmadd_ps(c, c, acc[i]);
+                }
+            }
+            for (int i = 0; i < CR_ROWS; i++)
+                rs[i] = 1.0f / __builtin_sqrtf(_mm512_reduce_add_ps(acc[i]) / (float)u + eps);
+            for (int i = 0; i < nr; i++) {
+                long o = (e * m + r0 + i) * u;
+                __m512 mv = _mm512_set1_ps(mean[i]), rv = _mm512_set1_ps(rs[i]);
+                for (long j = 0; j < u; j += 16) {
+                    __m512 xh = _mm512_mul_ps(_mm512_sub_ps(_mm512_add_ps(V16(yr[i] + j), V16(be + j)), mv), rv);
+                    if (xhat) _mm512_storeu_ps(xhat + o + j, xh);
+                    _mm512_storeu_ps(out + o + j, tanh_512(_mm512_fmadd_ps(xh, V16(we + j), V16(bb + j))));
+                }
+                if (rstd) rstd[e * m + r0 + i] = rs[i];
+            }
+        }
+#else
         for (long r = 0; r < m; r++) {
             const float *yr = y + r * ldy + e * u;
             float *orow = out + (e * m + r) * u;
             float *xr = xhat ? xhat + (e * m + r) * u : 0;
-#ifdef __AVX512F__
-            __m512 s = _mm512_setzero_ps();
-            for (long j = 0; j < u; j += 16) s = _mm512_add_ps(s, _mm512_add_ps(V16(yr + j), V16(be + j)));
-            __m512 mean = _mm512_set1_ps(_mm512_reduce_add_ps(s) / (float)u);
-            __m512 q = _mm512_setzero_ps();
-            for (long j = 0; j < u; j += 16) {
-                __m512 c = _mm512_sub_ps(_mm512_add_ps(V16(yr + j), V16(be + j)), mean);
-                q = _mm512_fmadd_ps(c, c, q);
-            }
-            float rs = 1.0f / __builtin_sqrtf(_mm512_reduce_add_ps(q) / (float)u + eps);
-            __m512 rv = _mm512_set1_ps(rs);
-            for (long j = 0; j < u; j += 16) {
-                __m512 xh = _mm512_mul_ps(_mm512_sub_ps(_mm512_add_ps(V16(yr + j), V16(be + j)), mean), rv);
-                if (xr) _mm512_storeu_ps(xr + j, xh);
-                _mm512_storeu_ps(orow + j, tanh_512(_mm512_fmadd_ps(xh, V16(we + j), V16(bb + j))));
-            }
-#else
             float s = 0.0f, q = 0.0f;
             for (long j = 0; j < u; j++) s += yr[j] + be[j];
             float mean = s / (float)u;
@@ -434,9 +457,9 @@ void skimo_critic_in_fwd(const float *y, long ldy, long m, long ne, long u, cons
                 if (xr) xr[j] = xh;
                 orow[j] = tanh_f(xh * we[j] + bb[j]);
             }
-#endif
             if (rstd) rstd[e * m + r] = rs;
         }
+#endif
     }
 }
 
@@ -453,34 +476,55 @@ void skimo_critic_in_bwd(const float *g, const float *t, const float *xhat, cons
     for (long e = 0; e < ne; e++) {
         const float *we = lnw + e * u;
         float *db = dbias + e * u, *dw = dlnw + e * u, *dl = dlnb + e * u;
+#ifdef __AVX512F__
+        for (long r0 = 0; r0 < m; r0 += CR_ROWS) {
+            long nr = m - r0 < CR_ROWS ? m - r0 : CR_ROWS;
+            __m512 s1[CR_ROWS], s2[CR_ROWS];
+            float m1[CR_ROWS], m2[CR_ROWS];
+            for (int i = 0; i < CR_ROWS; i++) s1[i] = s2[i] = _mm512_setzero_ps();
+            for (long j = 0; j < u; j += 16) {
+                __m512 wj = V16(we + j), dwj = V16(dw + j), dlj = V16(dl + j);
+                for (int i = 0; i < CR_ROWS; i++) {
+                    if (i >= nr) break;
+                    long o = (e * m + r0 + i) * u + j;
+                    __m512 tv = V16(t + o), xv = V16(xhat + o);
+                    __m512 a = _mm512_mul_ps(V16(g + o), _mm512_fnmadd_ps(tv, tv, _mm512_set1_ps(1.0f)));
+                    dwj = _mm512_fmadd_ps(a, xv, dwj);
+                    dlj = _mm512_add_ps(a, dlj);
+                    __m512 gx = _mm512_mul_ps(a, wj);
+                    s1[i] = _mm512_add_ps(s1[i], gx);
+                    s2[i] = _mm512_fmadd_ps(gx, xv, s2[i]);
+                }
+                _mm512_storeu_ps(dw + j, dwj);
+                _mm512_storeu_ps(dl + j, dlj);
+            }
+            for (int i = 0; i < nr; i++) {
+                m1[i] = _mm512_reduce_add_ps(s1[i]) / (float)u;
+                m2[i] = _mm512_reduce_add_ps(s2[i]) / (float)u;
+            }
+            for (long j = 0; j < u; j += 16) {
+                __m512 wj = V16(we + j), dbj = V16(db + j);
+                for (int i = 0; i < CR_ROWS; i++) {
+                    if (i >= nr) break;
+                    long o = (e * m + r0 + i) * u + j;
+                    __m512 tv = V16(t + o), xv = V16(xhat + o);
+                    __m512 a = _mm512_mul_ps(V16(g + o), _mm512_fnmadd_ps(tv, tv, _mm512_set1_ps(1.0f)));
+                    __m512 gx = _mm512_mul_ps(a, wj);
+                    __m512 gv = _mm512_mul_ps(_mm512_set1_ps(rstd[e * m + r0 + i]),
+                                              _mm512_sub_ps(_mm512_sub_ps(gx, _mm512_set1_ps(m1[i])),
+                                                            _mm512_mul_ps(xv, _mm512_set1_ps(m2[i]))));
+                    _mm512_storeu_ps(gy + (r0 + i) * ldg + e * u + j, gv);
+                    dbj = _mm512_add_ps(gv, dbj);
+                }
+                _mm512_storeu_ps(db + j, dbj);
+            }
+        }
+#else
         for (long r = 0; r < m; r++) {
             long o = (e * m + r) * u;
             const float *gr = g + o, *tr = t + o, *xr = xhat + o;
             float *gyr = gy + r * ldg + e * u;
             float rs = rstd[e * m + r];
-#ifdef __AVX512F__
-            __m512 s1 = _mm512_setzero_ps(), s2 = _mm512_setzero_ps();
-            for (long j = 0; j < u; j += 16) {
-                __m512 tv = V16(tr + j), xv = V16(xr + j);
-                __m512 a = _mm512_mul_ps(V16(gr + j), _mm512_fnmadd_ps(tv, tv, _mm512_set1_ps(1.0f)));
-                _mm512_storeu_ps(dw + j, _mm512_fmadd_ps(a, xv, V16(dw + j)));
-                _mm512_storeu_ps(dl + j, _mm512_add_ps(a, V16(dl + j)));
-                __m512 gx = _mm512_mul_ps(a, V16(we + j));
-                s1 = _mm512_add_ps(s1, gx);
-                s2 = _mm512_fmadd_ps(gx, xv, s2);
-            }
-            __m512 m1 = _mm512_set1_ps(_mm512_reduce_add_ps(s1) / (float)u);
-            __m512 m2 = _mm512_set1_ps(_mm512_reduce_add_ps(s2) / (float)u);
-            __m512 rv = _mm512_set1_ps(rs);
-            for (long j = 0; j < u; j += 16) {
-                __m512 tv = V16(tr + j), xv = V16(xr + j);
-                __m512 a = _mm512_mul_ps(V16(gr + j), _mm512_fnmadd_ps(tv, tv, _mm512_set1_ps(1.0f)));
-                __m512 gx = _mm512_mul_ps(a, V16(we + j));
-                __m512 gv = _mm512_mul_ps(rv, _mm512_sub_ps(_mm512_sub_ps(gx, m1), _mm512_mul_ps(xv, m2)));
-                _mm512_storeu_ps(gyr + j, gv);
-                _mm512_storeu_ps(db + j, _mm512_add_ps(gv, V16(db + j)));
-            }
-#else
             float s1 = 0.0f, s2 = 0.0f;
             for (long j = 0; j < u; j++) {
                 float a = gr[j] * (1.0f - tr[j] * tr[j]);
@@ -496,6 +540,31 @@ void skimo_critic_in_bwd(const float *g, const float *t, const float *xhat, cons
                 float gv = rs * (a * we[j] - m1 - xr[j] * m2);
                 gyr[j] = gv;
                 db[j] += gv;
+            }
+        }
+#endif
+    }
+}
+
+/* y[e, r, :] = ELU(y[e, r, :] + bias[e, :]) in place, e < ne, r < m, n columns (contiguous):
+ * an ensemble layer's bias and activation after its bmm, one pass over the warm output. */
+void skimo_bias_elu(float *y, long ne, long m, long n, const float *bias) {
+    for (long e = 0; e < ne; e++) {
+        const float *be = bias + e * n;
+        for (long r = 0; r < m; r++) {
+            float *row = y + (e * m + r) * n;
+#ifdef __AVX512F__
+            for (long j = 0; j < n; j += 16) {
+                __mmask16 mk = tail_mask(n - j);
+                __m512 v = _mm512_add_ps(_mm512_maskz_loadu_ps(mk, row + j), _mm512_maskz_loadu_ps(mk, be + j));
+                _mm512_mask_storeu_ps(row + j, mk, elu_512(v));
+            }
+#else
+#pragma omp simd
+            for (long j = 0; j < n; j++) {
+                float v = row[j] + be[j];
+                float ex = expm1_f(v < 0.0f ? v : 0.0f);
+                row[j] = v <= 0.0f ? ex : v;
             }
 #endif
         }

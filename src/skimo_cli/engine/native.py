@@ -143,6 +143,8 @@ def _bind(lib: ctypes.CDLL) -> None:
         + [ctypes.c_void_p] * 3
     )  # fmt: skip
     lib.skimo_critic_in_bwd.restype = None
+    lib.skimo_bias_elu.argtypes = [ctypes.c_void_p] + [ctypes.c_long] * 3 + [ctypes.c_void_p]
+    lib.skimo_bias_elu.restype = None
 
 
 def _self_check(lib: ctypes.CDLL) -> str | None:
@@ -350,6 +352,19 @@ def try_elu_out(x: Tensor, out: Tensor) -> bool:
         return False
     lib.skimo_elu_out(x.data_ptr(), out.data_ptr(), x.numel())
     return True
+
+
+def bias_elu_(y: Tensor, bias: Tensor) -> Tensor:
+    """y = ELU(y + bias) in place; y [E, M, n], bias [E, 1, n] (an ensemble layer after its
+    bmm): one native pass where it applies (as :func:`try_elu_out`), else add_ and
+    :func:`elu_`."""
+    lib = library()
+    if lib is not None and _flat(y) and _flat(bias) and y.dim() == 3 and _serial(y.numel()):
+        e, m, n = y.shape
+        if bias.shape == (e, 1, n):
+            lib.skimo_bias_elu(y.data_ptr(), e, m, n, bias.data_ptr())
+            return y
+    return elu_(y.add_(bias))
 
 
 def try_elu_grad(g: Tensor, out: Tensor, dst: Tensor) -> bool:

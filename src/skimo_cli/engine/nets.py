@@ -482,6 +482,32 @@ class _CriticInput(torch.autograd.Function):
         )
 
 
+class _EnsembleLinearELU(torch.autograd.Function):
+    """ELU(x @ W + b) for stacked heads: x [E, M, in], W [E, in, out], b [E, 1, out].
+
+    The bias and ELU go in place on the bmm output in one pass (``native.bias_elu_``), instead
+    of baddbmm's broadcast copy of the bias, its beta=1 GEMM and an out-of-place ELU; the
+    backward recovers ELU' from the output and computes only the gradients that are needed.
+    """
+
+    @staticmethod
+    def forward(ctx, x, weight, bias):  # type: ignore[override]
+        y = native.bias_elu_(torch.bmm(x, weight), bias)
+        ctx.save_for_backward(x, weight, y)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        x, weight, y = ctx.saved_tensors
+        need = ctx.needs_input_grad
+        gp = _mul_act_grad("elu", grad.contiguous(), y)
+        return (
+            torch.bmm(gp, weight.transpose(1, 2)) if need[0] else None,
+            torch.bmm(x.transpose(1, 2), gp) if need[1] else None,
+            gp.sum(1, keepdim=True) if need[2] else None,
+        )
+
+
 class Critic(nn.Module):
     """E independent Critic heads (algorithm.md §1.1): R = Critic(E=1), twin Q = Critic(E=2).
 
@@ -519,7 +545,7 @@ class Critic(nn.Module):
             )
             for i in range(num_layers - 1)
         )
-        self.act = activation_fn(activation)
+        self.act, self.activation = activation_fn(activation), activation
 
     def forward(self, x: Tensor) -> Tensor:
         """x [..., in] -> [E, ...] (one scalar per head)."""
@@ -529,10 +555,12 @@ class Critic(nn.Module):
         h = _CriticInput.apply(
             x2, self.first.weight, self.first.bias, self.ln_weight, self.ln_bias
         )  # [E, M, u]
-        for i, layer in enumerate(self.layers):
-            h = layer(h)
-            if i < len(self.layers) - 1:
-                h = self.act(h)
+        for layer in self.layers[:-1]:
+            if self.activation == "elu":
+                h = _EnsembleLinearELU.apply(h, layer.weight, layer.bias)
+            else:
+                h = self.act(layer(h))
+        h = self.layers[-1](h)
         return h.squeeze(-1).view(e, *lead)
 
     def _plain(self, x: Tensor) -> Tensor:
