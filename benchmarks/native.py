@@ -12,7 +12,12 @@ microseconds per call and nanoseconds per value, with 1 and 2 torch threads:
 * the ELU backward from its output, g * (1 + min(out, 0)), [1280, 128]: native against the
   two PyTorch passes of the fallback;
 * LayerNorm + tanh of a feature-major [128, 512] activation (R's first layer in the planner):
-  native against the seven PyTorch ops of the planner's fallback.
+  native against the seven PyTorch ops of the planner's fallback;
+* the downstream update's kernels, each against the PyTorch path its caller runs without it:
+  the Monte-Carlo KL's round trip and moments over K = 100 samples of [128, 10, 10] (the
+  actor's KL, with the gradient statistics), the twin Q's input block (bias, LayerNorm,
+  affine, tanh) forward + backward over 1,280 rows including its two matmuls, and the heads'
+  in-place bias + ELU on [2, 1280, 128].
 
 Each kernel is called directly, whatever the thread rule of ``native`` would choose; the table
 says which one that rule picks. The JSON records the kernels' status line.
@@ -144,6 +149,71 @@ def worker(threads: int) -> dict:
         torch.addcmul(b_full, y, scr, out=o).tanh_()
 
     add("layernorm+tanh [128,512]", y.numel(), "pytorch 7 ops", _best_us(ln_torch, 2000), not rule)
+
+    # The RL update's kernels: each against the PyTorch path the same function runs without it
+    from skimo_cli.engine import distributions, nets
+
+    def without(name, fn):
+        """fn() with native.<name> switched off (the PyTorch path of the caller)."""
+        saved = getattr(native, name)
+        setattr(native, name, lambda *a, **k: None if name.startswith("try_round") else False)
+        try:
+            return fn()
+        finally:
+            setattr(native, name, saved)
+
+    # MC-KL round trip + moments, the actor's KL: K = 100 samples of [128, 10, 10], with grad
+    k, shape = 100, (128, 10, 10)
+    loc = (torch.rand(shape, generator=g) * 2 - 1) * 2
+    scale = torch.rand(shape, generator=g) + 0.05
+    loc.requires_grad_(True)
+    noise = torch.randn(k, *shape, generator=g)
+    center = loc.detach()
+    numel = noise.numel()
+
+    def moments():
+        distributions._RoundTripMoments.apply(loc, scale, noise, center)
+
+    simd = bool(lib.skimo_simd())
+    add("mc-kl round trip [100,1280,10]", numel, "native", _best_us(moments, 50), simd)
+    add("mc-kl round trip [100,1280,10]", numel, "pytorch ops",
+        without("try_round_trip_moments", lambda: _best_us(moments, 50)), not simd)  # fmt: skip
+
+    # the twin Q's input block: [1280, 138] -> 2 heads x 128, forward + backward (with the
+    # block's two matmuls, which are the same either way)
+    critic = nets.Critic(138, 128, 5, 2, "elu", generator=torch.Generator().manual_seed(1))
+    xin = torch.randn(1280, 138, generator=g, requires_grad=True)
+    gup = torch.randn(2, 1280, 128, generator=g)
+    params = (critic.first.weight, critic.first.bias, critic.ln_weight, critic.ln_bias)
+
+    def block():
+        out = nets._CriticInput.apply(xin, *params)
+        torch.autograd.backward(out, gup)
+
+    def block_off():
+        return without("try_critic_in_fwd", lambda: without("try_critic_in_bwd",
+                                                            lambda: _best_us(block, 200)))  # fmt: skip
+
+    add("critic input fwd+bwd [2,1280,128]", 2 * 1280 * 128, "native", _best_us(block, 200), True)
+    add("critic input fwd+bwd [2,1280,128]", 2 * 1280 * 128, "pytorch ops", block_off(), False)
+
+    # the heads' hidden layers: bias + ELU in place on the bmm output
+    yb0 = torch.randn(2, 1280, 128, generator=g) * 2
+    yb, bb = yb0.clone(), torch.randn(2, 1, 128, generator=g)
+    rule = native._serial(yb.numel())
+    base = _best_us(lambda: yb.copy_(yb0), 1000)
+
+    def bias_nat():
+        yb.copy_(yb0)
+        lib.skimo_bias_elu(yb.data_ptr(), 2, 1280, 128, bb.data_ptr())
+
+    def bias_torch():
+        yb.copy_(yb0)
+        native._torch_elu_(yb.add_(bb))
+
+    add("bias+elu [2,1280,128]", yb.numel(), "native", _best_us(bias_nat, 1000) - base, rule)
+    add("bias+elu [2,1280,128]", yb.numel(), "pytorch 4 passes",
+        _best_us(bias_torch, 1000) - base, not rule)  # fmt: skip
     return {"threads": threads, "native_kernels": native.status(), "rows": rows}
 
 
@@ -158,11 +228,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     load_before = os.getloadavg()
     results = [run_worker([sys.executable, __file__, "--worker", str(t)]) for t in args.threads]
-    print(f"{'case':<26} {'impl':<18} {'thr':>3} {'us/call':>8} {'ns/value':>8}  rule picks")
+    print(f"{'case':<34} {'impl':<18} {'thr':>3} {'us/call':>8} {'ns/value':>8}  rule picks")
     for res in results:
         for r in res["rows"]:
             print(
-                f"{r['case']:<26} {r['impl']:<18} {res['threads']:>3} {r['us_per_call']:>8.1f} "
+                f"{r['case']:<34} {r['impl']:<18} {res['threads']:>3} {r['us_per_call']:>8.1f} "
                 f"{r['ns_per_value']:>8.3f}  {'yes' if r['picked_by_rule'] else ''}"
             )
     print(f"native kernels: {results[0]['native_kernels']}")
