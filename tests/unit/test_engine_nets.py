@@ -208,22 +208,23 @@ def test_critic_heads_match_a_per_head_reference_and_init() -> None:
     assert not torch.allclose(out2[1], out[1])
 
 
-@pytest.mark.parametrize("native_on", [True, False])
+@pytest.mark.parametrize(("native_on", "hidden"), [(True, 32), (False, 32), (True, 20)])
 @pytest.mark.parametrize("frozen", [False, True])
 def test_critic_input_block_forward_and_gradients_match_autograd(
-    native_on: bool, frozen: bool, monkeypatch: pytest.MonkeyPatch
+    native_on: bool, hidden: int, frozen: bool, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The fused input block (one native pass, or its PyTorch formulas) against autograd
-    through matmul -> layer_norm -> affine -> tanh, in float32 (the kernel: u a multiple of 16)
-    against a float64 reference; ``frozen``: parameters without grad (the actor's detached
-    call), only the input gradient."""
+    through matmul -> layer_norm -> affine -> tanh, in float32 against a float64 reference
+    (the kernel takes u = 32; u = 20, not a multiple of 16, takes the PyTorch formulas with the
+    kernels on); ``frozen``: parameters without grad (the actor's detached call), only the
+    input gradient. The hidden layers' bias + ELU kernel runs in the same forward."""
     from skimo_cli.engine import native
 
     if not native_on:
         monkeypatch.setenv("SKIMO_NATIVE", "0")
     native.reset()
     try:
-        critic = Critic(12, 32, 4, 2, "elu", generator=gen(7))
+        critic = Critic(12, hidden, 4, 2, "elu", generator=gen(7))
         with torch.no_grad():  # non-trivial LayerNorm parameters
             critic.ln_weight.normal_(1.0, 0.3, generator=gen(8))
             critic.ln_bias.normal_(0.0, 0.3, generator=gen(9))
