@@ -246,7 +246,7 @@ def import_minari(env: str, path: str | Path, *, progress: Progress | None = Non
         raise DataError(
             f"{path}: not a Minari dataset (expected data/{MINARI_FILE} inside the directory)"
         )
-    meta = _read_metadata(h5)
+    metadata = _read_metadata(h5)
     with _open(h5) as f:
         trajectories, hows = [], set()
         for tr, how in _minari_episodes(f, h5, progress):
@@ -254,10 +254,10 @@ def import_minari(env: str, path: str | Path, *, progress: Progress | None = Non
             hows.add(how)
     steps = sum(len(tr["actions"]) for tr in trajectories)
     for key, actual in (("total_episodes", len(trajectories)), ("total_steps", steps)):
-        if key in meta and isinstance(meta[key], int) and meta[key] != actual:
+        if key in metadata and isinstance(metadata[key], int) and metadata[key] != actual:
             raise DataError(
                 f"{h5}: holds {actual} {key.split('_')[1]} but {MINARI_METADATA} says "
-                f"{meta[key]} (an incomplete or modified copy; copy the dataset directory again)"
+                f"{metadata[key]} (an incomplete or modified copy; copy the dataset directory again)"
             )
     source: dict[str, Any] = {
         "kind": "minari",
@@ -265,8 +265,8 @@ def import_minari(env: str, path: str | Path, *, progress: Progress | None = Non
         "sha256": sha256_file(h5),
     }
     for key in ("dataset_id", "minari_version"):
-        if key in meta and isinstance(meta[key], (str, int, float)):
-            source[key] = meta[key]
+        if key in metadata and isinstance(metadata[key], (str, int, float)):
+            source[key] = metadata[key]
     ds = convert_official(trajectories, env, source=source)
     ds.manifest["conversion"].update(
         observation=" / ".join(sorted(hows)),

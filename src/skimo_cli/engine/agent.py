@@ -68,8 +68,7 @@ class SkiMoAgent:
             generator,
             explore=explore,
         )
-        stats["horizon"] = schedule.horizon
-        return z, mean, stats
+        return z, mean, {**stats, "horizon": schedule.horizon}
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, z: torch.Tensor) -> np.ndarray:

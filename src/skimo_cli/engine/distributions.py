@@ -193,6 +193,7 @@ class _RoundTripMoments(torch.autograd.Function):
             torch.sum(d, 0, out=part["m1"][c])
             if need_grad:
                 if masked:
+                    assert mask is not None
                     torch.sum(mask, 0, out=part["n0"][c])
                     md = mask * d
                     torch.sum(md, 0, out=part["n2"][c])

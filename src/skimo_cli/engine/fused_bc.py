@@ -152,6 +152,7 @@ def _run(
         part.last_m.addmm_(pol_in[-1].T, g_m)
         part.pol_b[-1] += g_m.sum(0)
         # g lives in one of the two ping-pong buffers; each op writes to the other.
+        assert w.last_m_t is not None and g_group is not None  # set when grad is needed
         g = torch.mm(g_m, w.last_m_t, out=nxt(rows, w.last_m_t.shape[1]))
         for i in range(n_p - 2, -1, -1):  # through act, then Linear i of pi^L
             g = _mul_act_grad(w.act, g, pol_in[i + 1], nxt(rows, g.shape[1]))

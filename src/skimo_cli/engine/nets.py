@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import cast
 
 import torch
 from torch import Tensor, nn
@@ -198,6 +199,7 @@ class _FusedMLP(torch.autograd.Function):
                 elif i == n - 1:
                     dst = final_chunks[c]
                 else:
+                    assert ping is not None  # no saved outputs: the ping-pong buffers
                     dst = ping[i % 2][: rows * cols].view(rows, cols)
                 torch.mm(h, weights[i], out=dst)
                 if i == 0 and gbias_chunks is not None:  # per-group bias, broadcast over rows
@@ -207,7 +209,7 @@ class _FusedMLP(torch.autograd.Function):
                 h = dst
                 if i < n - 1:
                     act_(h, scratch[: rows * cols].view(rows, cols))
-        if need_grad:
+        if outs is not None:  # need_grad
             ctx.save_for_backward(x, *outs[:-1], *weights)
         return final
 
@@ -351,9 +353,8 @@ class MLP(nn.Module):
         x2 = x.reshape(-1, self.in_dim).contiguous()
         if self.activation == "silu":  # derivative not recoverable from the output: autograd
             return self._plain(x2).view(*lead, self.out_dim)
-        return self._fused(x2, self.layers[0].weight, self.layers[0].bias, 1).view(
-            *lead, self.out_dim
-        )
+        first = self.linears[0]
+        return self._fused(x2, first.weight, first.bias, 1).view(*lead, self.out_dim)
 
     def forward_grouped(self, x: Tensor, extra: Tensor) -> Tensor:
         """MLP([x_r; extra_g]) where each extra row is shared by a group of consecutive x rows.
@@ -366,25 +367,31 @@ class MLP(nn.Module):
         g, k, d1 = x.shape
         if self.activation == "silu":
             return self.forward(torch.cat([x, extra[:, None].expand(g, k, -1)], -1))
-        w0, b0 = self.layers[0].weight, self.layers[0].bias
+        w0, b0 = self.linears[0].weight, self.linears[0].bias
         group_bias = torch.addmm(b0, extra, w0[d1:])  # [G, out_1]
         x2 = x.reshape(g * k, d1).contiguous()
         return self._fused(x2, w0[:d1], group_bias, k).view(g, k, self.out_dim)
 
     def _fused(self, x2: Tensor, w0: Tensor, b0: Tensor, group: int) -> Tensor:
-        params = [w0, b0] + [p for layer in self.layers[1:] for p in (layer.weight, layer.bias)]
-        chunk = _chunk_rows(x2, [layer.out_dim for layer in self.layers])
+        layers = self.linears
+        params = [w0, b0] + [p for layer in layers[1:] for p in (layer.weight, layer.bias)]
+        chunk = _chunk_rows(x2, [layer.out_dim for layer in layers])
         chunk = max(group, chunk - chunk % group)
         return _FusedMLP.apply(x2, self.activation, chunk, *params)
 
     def _plain(self, x: Tensor) -> Tensor:
         """Plain-autograd reference forward x [..., in] -> [..., out] (tests, silu)."""
         act = activation_fn(self.activation)
-        for i, layer in enumerate(self.layers):
+        for i, layer in enumerate(self.linears):
             x = x @ layer.weight + layer.bias
             if i < len(self.layers) - 1:
                 x = act(x)
         return x
+
+    @property
+    def linears(self) -> list[Linear]:
+        """The Linear layers, typed (``self.layers`` is an nn.ModuleList of them)."""
+        return cast("list[Linear]", self.layers)
 
 
 class EnsembleLinear(nn.Module):

@@ -16,7 +16,7 @@ the windows an uninterrupted run would.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -75,12 +75,12 @@ class WindowSampler:
 
 
 def rng_state(rng: np.random.Generator) -> dict[str, Any]:
-    return rng.bit_generator.state
+    return dict(rng.bit_generator.state)
 
 
 def rng_from_state(state: dict[str, Any]) -> np.random.Generator:
     bg = np.random.PCG64()
-    bg.state = state
+    bg.state = cast(Any, state)  # numpy types it as its TypedDict; any PCG64 state dict is valid
     return np.random.Generator(bg)
 
 

@@ -60,6 +60,9 @@ _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 class ObsNormalizer(nn.Module):
     """obs -> obs * scale + shift (buffers). Identity unless built with :meth:`maze`."""
 
+    scale: Tensor  # buffers, [obs_dim]
+    shift: Tensor
+
     def __init__(self, obs_dim: int) -> None:
         super().__init__()
         self.register_buffer("scale", torch.ones(obs_dim))
@@ -201,8 +204,8 @@ class WorldModel(nn.Module):
 @torch.no_grad()
 def soft_update_(target: nn.Module, online: nn.Module, tau: float) -> None:
     """target <- (1 - tau) * target + tau * online, parameter by parameter (Algorithm 1 l.6)."""
-    t_params = list(target.parameters())
-    o_params = list(online.parameters())
+    t_params: list[Tensor] = list(target.parameters())
+    o_params: list[Tensor] = list(online.parameters())
     if len(t_params) != len(o_params):
         raise ValueError("target and online modules have different parameters")
     torch._foreach_lerp_(t_params, o_params, tau)

@@ -32,7 +32,9 @@ def _fmt(v: Any) -> str:
 
 def render() -> str:
     names = [e["name"] for e in available_presets()["presets"]]
-    order = [n for n in ("maze", "kitchen", "misaligned_kitchen", "calvin") if n in names]
+    order: list[str] = [
+        n for n in ("maze", "kitchen", "misaligned_kitchen", "calvin") if n in names
+    ]
     order += [n for n in names if n not in order]
     paper = {n: preset_to_dict(load_preset(n)) for n in order}
     official = {n: preset_to_dict(load_preset(n, ["official"])) for n in order}
