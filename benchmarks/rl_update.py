@@ -13,7 +13,7 @@ Maze within 2x).
 FLOP count: every matmul of the update at 2*in*out per row per Linear forward; backward
 2*in*out per row for each weight gradient that is needed plus 2*in*out per row for each input
 gradient that is needed (none into observations, none into sg(h) inputs of the actor's first
-layer; actor-side D and Q run with detached parameters, so only input gradients -- the fused
+layer; actor-side D and Q run with their parameters frozen, so only input gradients -- the fused
 MLP and critic kernels skip the weight gradients of parameters without grad). Not counted:
 element-wise work (activations, LayerNorm, the 100-sample MC-KLs, Adam), so the floor is a
 lower bound. Other processes may share the cores (the JSON records the load average).

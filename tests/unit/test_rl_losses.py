@@ -162,8 +162,28 @@ def test_actor_loss_reaches_only_pi(objective):
     loss, _ = actor_loss(nets, batch, p.rl, 0.5, gen())
     loss.backward()
     assert reached(nets) == {"policy pi"}
-    # D and Q run with detached parameters: not even a zero .grad is left on the model.
+    # D and Q run with their parameters frozen: not even a zero .grad is left on the model,
+    # and they train again afterwards (requires_grad restored).
     assert all(q.grad is None for q in nets.model.parameters())
+    world = nets.model.world
+    assert all(q.requires_grad for m in (world.dynamics, world.critic) for q in m.parameters())
+
+
+def test_params_frozen_restores_what_it_froze_also_on_errors():
+    from skimo_cli.engine.rl_losses import _params_frozen
+
+    net = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.Linear(4, 2))
+    net[1].bias.requires_grad_(False)  # already frozen (e.g. freeze_model): stays frozen
+    x = torch.randn(5, 3, requires_grad=True)
+    with _params_frozen(net):
+        y = net(x)
+        assert not any(q.requires_grad for q in net.parameters())
+    assert [q.requires_grad for q in net.parameters()] == [True, True, True, False]
+    (gx,) = torch.autograd.grad(y.sum(), [x])  # the input gradient, through the weights
+    torch.testing.assert_close(gx, (net[1].weight @ net[0].weight).sum(0).expand(5, 3))
+    with pytest.raises(RuntimeError, match="boom"), _params_frozen(net):
+        raise RuntimeError("boom")
+    assert [q.requires_grad for q in net.parameters()] == [True, True, True, False]
 
 
 def test_gradients_are_scaled_by_one_over_n(monkeypatch):

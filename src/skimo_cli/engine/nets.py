@@ -219,8 +219,8 @@ class _FusedMLP(torch.autograd.Function):
         saved = ctx.saved_tensors
         x, hidden, weights = saved[0], saved[1:n], saved[n:]
         w_t = [w.T for w in weights]
-        # Which parameter gradients are wanted: none for detached parameters (the actor's
-        # functional_call through D), so their dW GEMMs and bias sums are skipped.
+        # Which parameter gradients are wanted: none for parameters without grad (the actor's
+        # calls through D with its parameters frozen), so their dW GEMMs and bias sums are skipped.
         need_w = ctx.needs_input_grad[3::2]
         need_b = ctx.needs_input_grad[4::2]
         if ctx.lean:  # the small-M path of forward: plain matmuls on whole tensors
@@ -373,7 +373,7 @@ class MLP(nn.Module):
         return self._fused(x2, w0[:d1], group_bias, k).view(g, k, self.out_dim)
 
     def _fused(self, x2: Tensor, w0: Tensor, b0: Tensor, group: int) -> Tensor:
-        layers = self.linears
+        layers = list(self.linears)  # (slicing an nn.ModuleList builds a new one: ~30 us)
         params = [w0, b0] + [p for layer in layers[1:] for p in (layer.weight, layer.bias)]
         chunk = _chunk_rows(x2, [layer.out_dim for layer in layers])
         chunk = max(group, chunk - chunk % group)
@@ -562,12 +562,13 @@ class Critic(nn.Module):
         h = _CriticInput.apply(
             x2, self.first.weight, self.first.bias, self.ln_weight, self.ln_bias
         )  # [E, M, u]
-        for layer in self.layers[:-1]:
+        layers = list(self.layers)
+        for layer in layers[:-1]:
             if self.activation == "elu":
                 h = _EnsembleLinearELU.apply(h, layer.weight, layer.bias)
             else:
                 h = self.act(layer(h))
-        h = self.layers[-1](h)
+        h = layers[-1](h)
         return h.squeeze(-1).view(e, *lead)
 
     def _plain(self, x: Tensor) -> Tensor:

@@ -41,9 +41,10 @@ step when the learner passes its latents):
 *Decision: the policy gradient flows through D.* In the imagined rollout h^_{t+1} is a function
 of a_0..a_t, so the gradient of Q(h^_t, a_t) reaches pi both through a_t and through the
 states it led to (pathwise, as in SVG/Dreamer-style imagination), which is the objective
-Eq. 7 writes. D and Q are evaluated with *detached parameters* (``torch.func.functional_call``
-on ``.detach()`` views), so no gradient ever reaches the model's parameters: they cannot be
-changed by the actor step, and no stray ``.grad`` is left on them. The KL term uses the
+Eq. 7 writes. D and Q are evaluated as functions of their inputs only (:func:`_params_frozen`:
+their parameters' ``requires_grad`` off while the actor's graph is recorded, restored after),
+so no gradient ever reaches the model's parameters: they cannot be changed by the actor step,
+no stray ``.grad`` is left on them, and no weight-gradient GEMM is spent on them. The KL term uses the
 ground-truth encodings h_t (p_frozen needs a real state for its own encoder).
 
 **Alpha loss** (§3.4): ``exp(log_alpha) * (delta - sg(mean_t KL_t))``: alpha grows when the
@@ -66,7 +67,7 @@ sac=true``). With s_t = preprocess(obs_t) and the observation critic Q(s, z)
           so only Q receives a gradient (D, R unused; E_psi gets none through Q)
     L_actor: a_t ~ pi(.|h_t), h_t = E_psi(s_t) *with gradient*, L_Q = clip(-sum_t rho^t mean_B
           min_i Q_i(s_t, a_t)), L_KL as above on pi(.|h_t); both reach pi and E_psi (the
-          actor optimiser trains both), Q through detached parameters only.
+          actor optimiser trains both), Q with its parameters frozen (inputs only).
 
 The schema requires N = 1 (``rl.planning_horizon``) with ``rl.sac``; the formulas hold for any N.
 
@@ -78,12 +79,13 @@ Randomness contract (tests reproduce it): ``model_loss`` draws one [B, N, Z] nor
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
-from torch.func import functional_call
 
 from skimo_cli.engine.distributions import TanhNormal, mc_kl, standard_normal
 from skimo_cli.engine.losses import scale_grad
@@ -344,8 +346,20 @@ def _sac_model_loss(
     return loss, {k: v.detach() for k, v in metrics.items()}
 
 
-def _detached_params(module: nn.Module) -> dict[str, Tensor]:
-    return {k: v.detach() for k, v in module.named_parameters()}
+@contextmanager
+def _params_frozen(module: nn.Module) -> Iterator[None]:
+    """Calls inside record no autograd path to ``module``'s parameters: their ``requires_grad``
+    is off for the duration and restored after (on errors too). Cheaper than
+    ``torch.func.functional_call`` on detached copies (no parameter swapping, ~0.1 ms a call)
+    and the same graph: gradients reach the inputs only."""
+    params = [p for p in module.parameters() if p.requires_grad]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in params:
+            p.requires_grad_(True)
 
 
 def actor_loss(
@@ -380,13 +394,11 @@ def actor_loss(
     pi0 = TanhNormal(pi.loc[:, 0], pi.scale[:, 0])  # pi(.|h_0): [B, Z]
     noise = standard_normal((n, b, z_dim), generator, h)  # slice t: the noise of a_t
     critic = model.world.critic
-    critic_params = _detached_params(critic)
     if cfg.actor_objective == "h0":
         states = h[:, 0].expand(n, *h[:, 0].shape)  # [N, B, d_h]
         actions = pi0.transform(noise)  # N independent draws from pi(.|h_0)
     elif cfg.actor_objective == "imagined":
         dynamics = model.world.dynamics
-        dyn_params = _detached_params(dynamics)
         calls = model.world.steps_per_skill  # H for single-step dynamics (§10), else 1
         h_hat, dist = h[:, 0], pi0
         state_list, action_list = [], []
@@ -396,13 +408,15 @@ def actor_loss(
             a = dist.transform(noise[t])
             state_list.append(h_hat)
             action_list.append(a)
-            if t < n - 1:  # gradient flows through D into earlier actions; D's params detached
-                for _ in range(calls):  # one skill step (WorldModel.next)
-                    h_hat = functional_call(dynamics, dyn_params, (h_hat, a))
+            if t < n - 1:  # gradient flows through D into earlier actions, not into D's params
+                with _params_frozen(dynamics):
+                    for _ in range(calls):  # one skill step (WorldModel.next)
+                        h_hat = dynamics(h_hat, a)
         states, actions = torch.stack(state_list), torch.stack(action_list)  # [N, B, .]
     else:
         raise ValueError(f"unknown actor_objective {cfg.actor_objective!r}")
-    q = functional_call(critic, critic_params, (torch.cat([states, actions], dim=-1),))
+    with _params_frozen(critic):
+        q = critic(torch.cat([states, actions], dim=-1))
     q_t = q.amin(0).mean(-1)  # [N]: mean_B min_i Q_i(h^_t, a_t)
     kl_t = _kl_to_prior(nets, pi, latents.h_prior[:, :n], generator).mean(0)  # [N]
     return _actor_objective(q_t, kl_t, rho_t, alpha_c, pi)
@@ -418,7 +432,7 @@ def _sac_actor_loss(
     n: int,
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """SkiMo + SAC's actor loss (module docstring; algorithm.md §10): a_t ~ pi(.|E_psi(s_t))
-    with E_psi's gradient, -min Q(s_t, a_t) through Q's detached parameters, plus the prior KL.
+    with E_psi's gradient, -min Q(s_t, a_t) with Q's parameters frozen, plus the prior KL.
     Same draws as the SkiMo actor loss: one [N, B, Z] normal (slice t for a_t), then the KLs."""
     _require_observation_critic(nets)
     model = nets.model
@@ -437,7 +451,8 @@ def _sac_actor_loss(
     noise = standard_normal((n, b, z_dim), generator, h)  # slice t: the noise of a_t
     actions = pi.transform(noise.transpose(0, 1))  # [B, N, Z]
     critic = model.world.critic
-    q = functional_call(critic, _detached_params(critic), (torch.cat([s, actions], dim=-1),))
+    with _params_frozen(critic):
+        q = critic(torch.cat([s, actions], dim=-1))
     q_t = q.amin(0).mean(0)  # [N]: mean_B min_i Q_i(s_t, a_t)
     kl_t = _kl_to_prior(nets, pi, h_prior, generator).mean(0)  # [N]
     return _actor_objective(q_t, kl_t, rho_t, alpha_c, pi)
