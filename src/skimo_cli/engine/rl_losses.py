@@ -402,14 +402,14 @@ def actor_loss(
         calls = model.world.steps_per_skill  # H for single-step dynamics (§10), else 1
         h_hat, dist = h[:, 0], pi0
         state_list, action_list = [], []
-        for t in range(n):
-            if t > 0:
-                dist = nets.policy(h_hat)
-            a = dist.transform(noise[t])
-            state_list.append(h_hat)
-            action_list.append(a)
-            if t < n - 1:  # gradient flows through D into earlier actions, not into D's params
-                with _params_frozen(dynamics):
+        with _params_frozen(dynamics):  # (pi is not part of D: its calls here keep their grads)
+            for t in range(n):
+                if t > 0:
+                    dist = nets.policy(h_hat)
+                a = dist.transform(noise[t])
+                state_list.append(h_hat)
+                action_list.append(a)
+                if t < n - 1:  # gradient flows through D into earlier actions, not its params
                     for _ in range(calls):  # one skill step (WorldModel.next)
                         h_hat = dynamics(h_hat, a)
         states, actions = torch.stack(state_list), torch.stack(action_list)  # [N, B, .]
