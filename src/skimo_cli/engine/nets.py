@@ -8,7 +8,10 @@ No algorithm logic lives here. Three facts of the spec shape this module:
 * **Critic head** (the reward model is E=1 heads, the twin Q E=2): Linear(in, u) with PyTorch's
   default init -> LayerNorm(u) -> Tanh -> MLP(u -> ... -> 1) whose last Linear is orthogonal
   with gain 0.01. The heads are independent networks; here they are *stacked* (weights
-  ``[E, in, out]``) and run with one ``torch.baddbmm`` per layer instead of a Python loop.
+  ``[E, in, out]``) and run with one batched matmul per layer instead of a Python loop (the
+  first layer, LayerNorm and tanh as :class:`_CriticInput`, the hidden layers' bias and ELU
+  fused after their bmm as :class:`_EnsembleLinearELU`; ``Critic._plain`` is the plain
+  autograd reference they are tested against).
 * Every initialiser takes an explicit ``torch.Generator`` (same seed -> same weights).
 
 Design note (deliberate departure from ``nn.Linear``): weights are stored as ``[in, out]``
