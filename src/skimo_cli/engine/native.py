@@ -162,9 +162,10 @@ def _self_check(lib: ctypes.CDLL) -> str | None:
     ref = torch.tanh(y * w[:, None] / y.square().sum(0).sqrt() + b[:, None])
     if not torch.allclose(out, ref, rtol=2e-6, atol=4e-7):
         return f"LayerNorm + tanh differs from PyTorch by {float((out - ref).abs().max()):.3g}"
-    # the MC-KL round trip: 3 samples of 37 values, two of them saturating
-    loc = torch.linspace(-4.0, 4.0, 37)
-    noise = torch.stack([torch.linspace(-1.0, 1.0, 37), torch.zeros(37), torch.full((37,), 3.0)])
+    # the MC-KL round trip: 3 samples of 37 values, |x| <= 3 (well conditioned: tanh roundings
+    # move x' by < 1e-5) and x >= 10 (tanh is 1 in float32 for any implementation: clamped)
+    loc = torch.linspace(-1.5, 1.5, 37)
+    noise = torch.stack([torch.linspace(-0.75, 0.75, 37), torch.zeros(37), torch.full((37,), 6.0)])
     scale, stats = torch.full((37,), 2.0), torch.empty(6, 37)
     lib.skimo_rt_moments(loc.data_ptr(), scale.data_ptr(), noise.data_ptr(), loc.data_ptr(),
                          3, 37, stats.data_ptr(), 1)  # fmt: skip
