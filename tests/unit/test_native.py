@@ -386,8 +386,11 @@ def test_round_trip_matches_float64_and_saturates_like_the_clamp():
 
 @needs_native
 @pytest.mark.parametrize("need_grad", [True, False])
-def test_round_trip_moments_match_the_pytorch_ops(one_thread, need_grad):
-    """Saturating and non-saturating samples, K = 100, an odd element count (loop tails)."""
+def test_round_trip_moments_match_float64_and_the_pytorch_ops(one_thread, need_grad):
+    """Saturating and non-saturating samples, K = 100, an odd element count (loop tails).
+    Reference: the samples x = loc + scale * eps in float32 (as the kernel forms them), a
+    correctly rounded float32 tanh, the clamp, then float64 -- so the clamp decisions do not
+    depend on this machine's PyTorch tanh kernel; the PyTorch ops themselves agree on average."""
     if not native.library().skimo_simd():
         pytest.skip("this build has no AVX-512 round trip (PyTorch ops are used instead)")
     g = torch.Generator().manual_seed(3)
@@ -397,14 +400,24 @@ def test_round_trip_moments_match_the_pytorch_ops(one_thread, need_grad):
     noise = torch.randn(k, p, generator=g)
     center = loc + 0.1 * torch.randn(p, generator=g)
     got = native.try_round_trip_moments(loc, scale, noise, center, need_grad)
-    ref = _rt_moments_torch(loc, scale, noise, center)
     assert got is not None and got.shape == (6 if need_grad else 2, p)
+    x = torch.addcmul(loc, scale, noise)  # float32 (the kernel's fma may differ by an ulp)
+    y = torch.tanh(x.double()).float()
+    mask = (y.abs() <= RT_CLAMP32).double()
+    eps, d = (
+        noise.double(),
+        torch.atanh(y.clamp(-RT_CLAMP32, RT_CLAMP32).double()) - center.double(),
+    )
+    ref = torch.stack([d.mean(0), d.square().mean(0), mask.mean(0), (mask * eps).mean(0),
+                       (mask * d).mean(0), (mask * eps * d).mean(0)])[: got.shape[0]]  # fmt: skip
     # per-sample differences are tanh/atanh roundings, amplified near saturation
-    torch.testing.assert_close(got, ref[: got.shape[0]], atol=2e-3, rtol=1e-3)
-    assert float((got - ref[: got.shape[0]]).abs().mean()) < 2e-5
+    torch.testing.assert_close(got.double(), ref, atol=2e-3, rtol=1e-3)
+    assert float((got.double() - ref).abs().mean()) < 2e-5
     if need_grad:
-        assert torch.equal(got[2], ref[2])  # the same samples clamp
+        assert torch.equal(got[2], ref[2].float())  # the same samples clamp (counts / K)
         assert float(got[2].min()) < 0.9  # some of them did
+    torch_ops = _rt_moments_torch(loc, scale, noise, center)[: got.shape[0]]
+    assert float((got - torch_ops).abs().mean()) < 2e-5
 
 
 @needs_native
