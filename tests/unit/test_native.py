@@ -425,7 +425,9 @@ def test_round_trip_moments_fall_back_where_the_kernel_does_not_apply(monkeypatc
     from skimo_cli.engine.distributions import TanhNormal, sample_moments
 
     g = torch.Generator().manual_seed(4)
-    loc, scale = torch.randn(40, 10, generator=g), torch.rand(40, 10, generator=g) + 0.1
+    # |x| <= 4: no saturation, so the tanh of this machine's PyTorch and the kernel's agree
+    loc = torch.randn(40, 10, generator=g).clamp(-2.0, 2.0)
+    scale = torch.rand(40, 10, generator=g) * 0.4 + 0.1
     noise = torch.randn(7, 40, 10, generator=g)
     assert native.try_round_trip_moments(loc.double(), scale.double(), noise.double(),
                                          loc.double(), True) is None  # fmt: skip
