@@ -266,8 +266,8 @@ static inline __m512 round_trip_512(__m512 x, __mmask16 *inside) {
     /* |tanh x| = e / (e + 2) below 1; 1 - 2 / (e + 2) from 1 on, exact to well below an ulp
      * where |tanh x| nears 1 (e + 2 there carries a rounding of e's size) */
     __mmask16 big = _mm512_cmp_ps_mask(ax, _mm512_set1_ps(1.0f), _CMP_GE_OQ);
-    __m512 a = _mm512_mask_blend_ps(big, _mm512_mul_ps(e, inv),
-                                    _mm512_fnmadd_ps(_mm512_set1_ps(2.0f), inv, _mm512_set1_ps(1.0f)));
+    __m512 one_minus = _mm512_fnmadd_ps(_mm512_set1_ps(2.0f), inv, _mm512_set1_ps(1.0f));
+    __m512 a = _mm512_mask_blend_ps(big, _mm512_mul_ps(e, inv), one_minus);
     *inside = _mm512_cmp_ps_mask(a, _mm512_set1_ps(RT_CLAMP), _CMP_LE_OQ);
     a = _mm512_min_ps(a, _mm512_set1_ps(RT_CLAMP));
     __m512 t = _mm512_add_ps(a, a);
@@ -407,13 +407,15 @@ void skimo_critic_in_fwd(const float *y, long ldy, long m, long ne, long u, cons
             long nr = m - r0 < CR_ROWS ? m - r0 : CR_ROWS;
             const float *yr[CR_ROWS];
             /* rows past the end repeat the last one (computed, never stored) */
-            for (int i = 0; i < CR_ROWS; i++) yr[i] = y + (r0 + (i < nr ? i : nr - 1)) * ldy + e * u;
+            for (int i = 0; i < CR_ROWS; i++)
+                yr[i] = y + (r0 + (i < nr ? i : nr - 1)) * ldy + e * u;
             __m512 acc[CR_ROWS];
             float mean[CR_ROWS], rs[CR_ROWS];
             for (int i = 0; i < CR_ROWS; i++) acc[i] = _mm512_setzero_ps();
             for (long j = 0; j < u; j += 16) {
                 __m512 bj = V16(be + j);
-                for (int i = 0; i < CR_ROWS; i++) acc[i] = _mm512_add_ps(acc[i], _mm512_add_ps(V16(yr[i] + j), bj));
+                for (int i = 0; i < CR_ROWS; i++)
+                    acc[i] = _mm512_add_ps(acc[i], _mm512_add_ps(V16(yr[i] + j), bj));
             }
             for (int i = 0; i < CR_ROWS; i++) {
                 mean[i] = _mm512_reduce_add_ps(acc[i]) / (float)u;
@@ -422,7 +424,8 @@ void skimo_critic_in_fwd(const float *y, long ldy, long m, long ne, long u, cons
             for (long j = 0; j < u; j += 16) {
                 __m512 bj = V16(be + j);
                 for (int i = 0; i < CR_ROWS; i++) {
-                    __m512 c = _mm512_sub_ps(_mm512_add_ps(V16(yr[i] + j), bj), _mm512_set1_ps(mean[i]));
+                    __m512 c = _mm512_sub_ps(_mm512_add_ps(V16(yr[i] + j), bj),
+                                             _mm512_set1_ps(mean[i]));
                     acc[i] = _mm512_fmadd_ps(c, c, acc[i]);
                 }
             }
@@ -432,9 +435,11 @@ void skimo_critic_in_fwd(const float *y, long ldy, long m, long ne, long u, cons
                 long o = (e * m + r0 + i) * u;
                 __m512 mv = _mm512_set1_ps(mean[i]), rv = _mm512_set1_ps(rs[i]);
                 for (long j = 0; j < u; j += 16) {
-                    __m512 xh = _mm512_mul_ps(_mm512_sub_ps(_mm512_add_ps(V16(yr[i] + j), V16(be + j)), mv), rv);
+                    __m512 v = _mm512_add_ps(V16(yr[i] + j), V16(be + j));
+                    __m512 xh = _mm512_mul_ps(_mm512_sub_ps(v, mv), rv);
                     if (xhat) _mm512_storeu_ps(xhat + o + j, xh);
-                    _mm512_storeu_ps(out + o + j, tanh_512(_mm512_fmadd_ps(xh, V16(we + j), V16(bb + j))));
+                    __m512 t = tanh_512(_mm512_fmadd_ps(xh, V16(we + j), V16(bb + j)));
+                    _mm512_storeu_ps(out + o + j, t);
                 }
                 if (rstd) rstd[e * m + r0 + i] = rs[i];
             }
@@ -488,7 +493,8 @@ void skimo_critic_in_bwd(const float *g, const float *t, const float *xhat, cons
                     if (i >= nr) break;
                     long o = (e * m + r0 + i) * u + j;
                     __m512 tv = V16(t + o), xv = V16(xhat + o);
-                    __m512 a = _mm512_mul_ps(V16(g + o), _mm512_fnmadd_ps(tv, tv, _mm512_set1_ps(1.0f)));
+                    __m512 dt = _mm512_fnmadd_ps(tv, tv, _mm512_set1_ps(1.0f)); /* 1 - t^2 */
+                    __m512 a = _mm512_mul_ps(V16(g + o), dt);
                     dwj = _mm512_fmadd_ps(a, xv, dwj);
                     dlj = _mm512_add_ps(a, dlj);
                     __m512 gx = _mm512_mul_ps(a, wj);
@@ -508,11 +514,12 @@ void skimo_critic_in_bwd(const float *g, const float *t, const float *xhat, cons
                     if (i >= nr) break;
                     long o = (e * m + r0 + i) * u + j;
                     __m512 tv = V16(t + o), xv = V16(xhat + o);
-                    __m512 a = _mm512_mul_ps(V16(g + o), _mm512_fnmadd_ps(tv, tv, _mm512_set1_ps(1.0f)));
+                    __m512 dt = _mm512_fnmadd_ps(tv, tv, _mm512_set1_ps(1.0f)); /* 1 - t^2 */
+                    __m512 a = _mm512_mul_ps(V16(g + o), dt);
                     __m512 gx = _mm512_mul_ps(a, wj);
-                    __m512 gv = _mm512_mul_ps(_mm512_set1_ps(rstd[e * m + r0 + i]),
-                                              _mm512_sub_ps(_mm512_sub_ps(gx, _mm512_set1_ps(m1[i])),
-                                                            _mm512_mul_ps(xv, _mm512_set1_ps(m2[i]))));
+                    __m512 cgx = _mm512_sub_ps(_mm512_sub_ps(gx, _mm512_set1_ps(m1[i])),
+                                               _mm512_mul_ps(xv, _mm512_set1_ps(m2[i])));
+                    __m512 gv = _mm512_mul_ps(_mm512_set1_ps(rstd[e * m + r0 + i]), cgx);
                     _mm512_storeu_ps(gy + (r0 + i) * ldg + e * u + j, gv);
                     dbj = _mm512_add_ps(gv, dbj);
                 }
@@ -556,7 +563,8 @@ void skimo_bias_elu(float *y, long ne, long m, long n, const float *bias) {
 #ifdef __AVX512F__
             for (long j = 0; j < n; j += 16) {
                 __mmask16 mk = tail_mask(n - j);
-                __m512 v = _mm512_add_ps(_mm512_maskz_loadu_ps(mk, row + j), _mm512_maskz_loadu_ps(mk, be + j));
+                __m512 v = _mm512_add_ps(_mm512_maskz_loadu_ps(mk, row + j),
+                                         _mm512_maskz_loadu_ps(mk, be + j));
                 _mm512_mask_storeu_ps(row + j, mk, elu_512(v));
             }
 #else

@@ -175,7 +175,8 @@ class _RoundTripMoments(torch.autograd.Function):
         if stats is not None:  # one native pass (engine/native.py), same quantities
             if need_grad:
                 ctx.save_for_backward(*stats[2:])
-            return stats[0], stats[1]
+            # own storage for the outputs: an in-place op on them must not touch the saved rows
+            return stats[0].clone(), stats[1].clone()
         lo, hi = torch.aminmax(noise)
         bound = loc.abs() + scale * torch.maximum(-lo, hi)
         masked = bool(bound.max() >= _SAFE_ABS_X) if bound.numel() else False

@@ -173,7 +173,8 @@ def _self_check(lib: ctypes.CDLL) -> str | None:
     d = torch.atanh(y.clamp(-ATANH_CLAMP32, ATANH_CLAMP32)) - loc
     ref = torch.stack([d.mean(0), d.square().mean(0), (y.abs() <= ATANH_CLAMP32).float().mean(0)])
     if not torch.allclose(stats[:3], ref, rtol=1e-4, atol=1e-4):
-        return f"the MC-KL round trip differs from PyTorch by {float((stats[:3] - ref).abs().max()):.3g}"
+        worst = float((stats[:3] - ref).abs().max())
+        return f"the MC-KL round trip differs from PyTorch by {worst:.3g}"
     return None
 
 

@@ -44,8 +44,8 @@ states it led to (pathwise, as in SVG/Dreamer-style imagination), which is the o
 Eq. 7 writes. D and Q are evaluated as functions of their inputs only (:func:`_params_frozen`:
 their parameters' ``requires_grad`` off while the actor's graph is recorded, restored after),
 so no gradient ever reaches the model's parameters: they cannot be changed by the actor step,
-no stray ``.grad`` is left on them, and no weight-gradient GEMM is spent on them. The KL term uses the
-ground-truth encodings h_t (p_frozen needs a real state for its own encoder).
+no stray ``.grad`` is left on them, and no weight-gradient GEMM is spent on them. The KL term
+uses the ground-truth encodings h_t (p_frozen needs a real state for its own encoder).
 
 **Alpha loss** (§3.4): ``exp(log_alpha) * (delta - sg(mean_t KL_t))``: alpha grows when the
 policy-to-prior KL exceeds the target divergence delta and shrinks below it.
