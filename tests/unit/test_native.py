@@ -5,6 +5,7 @@ self-check -- each of which must leave the same functions working through PyTorc
 
 from __future__ import annotations
 
+import copy
 import os
 import stat
 from pathlib import Path
@@ -235,7 +236,7 @@ def test_source_ships_with_the_package():
 
 
 @needs_native
-def test_portable_build_matches_torch(tmp_path):
+def test_portable_build_matches_torch(tmp_path, monkeypatch):
     """The C fallback loops (CPUs without AVX-512): built without -march=native, so this
     machine runs them too; same checks as the AVX-512 path at a looser tolerance."""
     import ctypes
@@ -264,6 +265,25 @@ def test_portable_build_matches_torch(tmp_path):
     assert lib.skimo_simd() == 0
     xs = _rt_inputs()  # the round trip's plain loops (libm tanhf / atanhf)
     _assert_round_trip_accurate(*_rt_elementwise(lib, xs), xs)
+    # the critic heads' kernels (input block forward / backward, bias + ELU): the portable
+    # build in place of this machine's, the heads against float64 autograd
+    monkeypatch.setattr(native, "_lib", lib)
+    monkeypatch.setattr(native, "_status", "on (portable build, test)")
+    critic = nets.Critic(12, 32, 4, 2, "elu", generator=torch.Generator().manual_seed(7))
+    with torch.no_grad():
+        critic.ln_weight.normal_(1.0, 0.3, generator=g)
+        critic.first.bias.normal_(0.0, 0.5, generator=g)
+    x = torch.randn(37, 12, generator=g, requires_grad=True)
+    up = torch.randn(2, 37, generator=g)
+    wrt = [x, *critic.parameters()]
+    grads = torch.autograd.grad((critic(x) * up).sum(), wrt)
+    ref_critic = copy.deepcopy(critic).double()
+    x64 = x.detach().double().requires_grad_(True)
+    ref = ref_critic._plain(x64)
+    ref_grads = torch.autograd.grad((ref * up.double()).sum(), [x64, *ref_critic.parameters()])
+    torch.testing.assert_close(critic(x).double(), ref, atol=2e-6, rtol=1e-5)
+    for got_g, ref_g in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(got_g.double(), ref_g, atol=2e-5, rtol=1e-4)
 
 
 @needs_native
