@@ -153,6 +153,31 @@ def test_fused_mlp_with_frozen_parameters_skips_their_gradients(
     assert mm_trained - mm_frozen == 4 * chunks  # one dW GEMM per layer and chunk
 
 
+@pytest.mark.parametrize("rows", [40, 3000])  # the small-M path; many staged chunks
+@pytest.mark.parametrize("act", ["elu", "relu"])
+def test_fused_mlp_float32_with_the_native_kernels_matches_float64(
+    rows: int, act: str, small_chunks: None
+) -> None:
+    """float32 runs the native kernels (ELU in place, its backward from the output) where the
+    float64 tests above run PyTorch ops: forward and gradients against float64 autograd."""
+    g = gen(9)
+    mlp = MLP(6, 5, 32, 4, act, generator=g)
+    with torch.no_grad():
+        for layer in mlp.layers:
+            layer.bias.normal_(0.0, 0.5, generator=g)
+    x = torch.randn(rows, 6, generator=g, requires_grad=True)
+    up = torch.randn(rows, 5, generator=g)
+    out = mlp(x)
+    grads = torch.autograd.grad((out * up).sum(), [x, *mlp.parameters()])
+    ref_mlp = copy.deepcopy(mlp).double()
+    x64 = x.detach().double().requires_grad_(True)
+    ref = ref_mlp._plain(x64)
+    ref_grads = torch.autograd.grad((ref * up.double()).sum(), [x64, *ref_mlp.parameters()])
+    torch.testing.assert_close(out.double(), ref, atol=2e-6, rtol=1e-5)
+    for a, b in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(a.double(), b, atol=5e-5, rtol=1e-4)
+
+
 def test_fused_mlp_gradcheck_small() -> None:
     g = gen(3)
     mlp = MLP(3, 2, 4, 3, "elu", generator=g).double()
