@@ -8,7 +8,10 @@ N = 10; Kitchen 256, N = 3) on a synthetic batch, and reports the median ms per 
 update's FLOPs counted analytically from the layer sizes, and the fp32 matmul peak (best
 GFLOP/s of a 2048^2 ``torch.mm`` with the same threads) measured right before each timed
 update; ``floor_ms`` = FLOPs / best peak, and ``x_floor`` = median time / floor (acceptance:
-Maze within 2x).
+Maze within 2x). ``x_floor_one_thread_peak`` (column ``x 1thr``) reads the same median against
+the *one-thread* peak, measured after the timed updates: the issue states its targets "on 2
+cores" against "the peak" of this host, ~150 GFLOP/s, which is its one-thread matmul peak, so
+a 2-thread row read that way is the issue's own definition; with one thread both agree.
 
 FLOP count: every matmul of the update at 2*in*out per row per Linear forward; backward
 2*in*out per row for each weight gradient that is needed plus 2*in*out per row for each input
@@ -168,6 +171,13 @@ def worker(case: str, warmup: int, timed: int, threads: int) -> dict:
         times.append(time.perf_counter() - t)
     med, best = statistics.median(times), max(peaks)
     floor = total / best
+    # The issue states the target against "the peak" of this 2-core host, ~150 GFLOP/s: its
+    # one-thread matmul peak. Measured here too, so multi-thread rows can be read that way.
+    torch.set_num_threads(1)
+    peak_1t = max(max(matmul_rate(a, bm, 3)) for _ in range(3))
+    if threads == 1:  # the same quantity: the best of both measurements
+        peak_1t = max(peak_1t, best)
+    torch.set_num_threads(threads)
     rl = preset.rl
     return {
         "case": case,
@@ -191,6 +201,8 @@ def worker(case: str, warmup: int, timed: int, threads: int) -> dict:
         "x_floor_adjacent_median": statistics.median(
             t / (total / p) for t, p in zip(times, peaks, strict=True)
         ),
+        "one_thread_peak_gflops": peak_1t,
+        "x_floor_one_thread_peak": med / (total / peak_1t),
     }
 
 
@@ -225,14 +237,15 @@ def main(argv: list[str] | None = None) -> int:
     report = make_report(machine_info(thread_counts), load_before, results)
     print(
         f"{'case':22s} {'thr':>3s} {'B':>4s} {'N':>3s} {'GFLOP':>6s} {'peak':>6s} {'floor ms':>9s} "
-        f"{'median ms':>10s} {'x floor':>8s} {'x adj':>6s}"
+        f"{'median ms':>10s} {'x floor':>8s} {'x adj':>6s} {'x 1thr':>6s}"
     )
     for r in results:
         print(
             f"{r['case']:22s} {r['threads']:3d} {r['batch_size']:4d} {r['planning_horizon']:3d} "
             f"{r['gflop_per_update']:6.2f} "
             f"{r['matmul_peak_gflops']:6.0f} {r['floor_ms']:9.1f} {r['median_ms']:10.1f} "
-            f"{r['x_floor']:8.2f} {r['x_floor_adjacent_median']:6.2f}"
+            f"{r['x_floor']:8.2f} {r['x_floor_adjacent_median']:6.2f} "
+            f"{r['x_floor_one_thread_peak']:6.2f}"
         )
     print(f"load average before {load_before}, after {report['load_average_after']}")
     write_report(args.out, report)
