@@ -485,3 +485,108 @@ def test_bias_elu_in_place(one_thread, n):
     torch.testing.assert_close(out.double(), ref, atol=1e-7, rtol=1e-6)
     if native.library() is not None:
         _assert_ulps(out.flatten(), ref.flatten(), 4.0)
+
+
+# -- the KL's noise: Philox4x32-10 + Box-Muller (distributions.kl_noise) ----------------------
+
+_PM, _PW, _M32 = (0xD2511F53, 0xCD9E8D57), (0x9E3779B9, 0xBB67AE85), 0xFFFFFFFF
+
+
+def _philox_ref(blocks, key):
+    """Philox4x32-10 of counters (b, 0, 0, 0) in numpy uint64 arithmetic (the reference)."""
+    import numpy as np
+
+    b = np.asarray(blocks, dtype=np.uint64)
+    c = [b & np.uint64(_M32), b >> np.uint64(32), np.zeros_like(b), np.zeros_like(b)]
+    k0, k1 = np.uint64(key & _M32), np.uint64(key >> 32)
+    for _ in range(10):
+        p0, p1 = np.uint64(_PM[0]) * c[0], np.uint64(_PM[1]) * c[2]
+        h0, l0 = p0 >> np.uint64(32), p0 & np.uint64(_M32)
+        h1, l1 = p1 >> np.uint64(32), p1 & np.uint64(_M32)
+        c = [h1 ^ c[1] ^ k0, l1, h0 ^ c[3] ^ k1, l0]
+        k0, k1 = (
+            (k0 + np.uint64(_PW[0])) & np.uint64(_M32),
+            (k1 + np.uint64(_PW[1])) & np.uint64(_M32),
+        )
+    return c
+
+
+def _normals_ref(n, key):
+    """The stream's definition (_native.c) in float64."""
+    import numpy as np
+
+    i = np.arange(n)
+    g, lane, j = i // 64, i % 16, (i % 64) // 16
+    r = _philox_ref(16 * g + lane, key)
+    a, c = np.where(j < 2, r[0], r[2]), np.where(j < 2, r[1], r[3])
+    u1 = ((a >> np.uint64(8)) + np.uint64(1)).astype(np.float64) * 2.0**-24
+    u2 = (c >> np.uint64(8)).astype(np.float64) * 2.0**-24
+    rho, theta = np.sqrt(-2 * np.log(u1)), 2 * np.pi * u2
+    return torch.from_numpy(np.where(j % 2 == 0, rho * np.cos(theta), rho * np.sin(theta)))
+
+
+def test_philox_reference_known_answer():
+    """Random123's known-answer vector for Philox4x32-10, counter 0 and key 0."""
+    words = [int(w[0]) for w in _philox_ref([0], 0)]
+    assert words == [0x6627E8D5, 0xE169C58D, 0xBC57AC4C, 0x9B00DBD8]
+
+
+@needs_native
+@pytest.mark.parametrize("n", [1, 63, 64, 1000, 100003])  # every tail of the 64-normal groups
+def test_kl_noise_every_implementation_gives_the_stream(n, monkeypatch, tmp_path):
+    from skimo_cli.engine.distributions import kl_noise
+
+    key = 0x1234567890ABCDEF
+    ref = _normals_ref(n, key)
+    like = torch.zeros(1)
+    native_out = kl_noise(key, (n,), like)
+    assert native.try_kl_normal(key, torch.empty(n))  # the kernel, not a fallback, ran above
+    torch.testing.assert_close(native_out.double(), ref, atol=1e-6, rtol=1e-6)
+    import ctypes  # the portable C loop (CPUs without AVX-512)
+
+    out = tmp_path / "portable.so"
+    native._build(native._compiler(), native._BASE_FLAGS, out)
+    lib = ctypes.CDLL(str(out))
+    native._bind(lib)
+    port = torch.empty(n)
+    lib.skimo_kl_normal(key & _M32, key >> 32, n, port.data_ptr())
+    torch.testing.assert_close(port.double(), ref, atol=5e-6, rtol=1e-5)
+    monkeypatch.setattr(native, "try_kl_normal", lambda *a, **k: False)  # PyTorch integer ops
+    torch.testing.assert_close(kl_noise(key, (n,), like).double(), ref, atol=5e-6, rtol=1e-5)
+    torch.testing.assert_close(kl_noise(key, (n,), like.double()), ref, atol=5e-6, rtol=1e-5)
+
+
+def test_kl_noise_is_standard_normal_and_keys_are_independent():
+    import math
+
+    from skimo_cli.engine.distributions import kl_noise
+
+    like = torch.zeros(1)
+    z = kl_noise(7, (1 << 20,), like).double()
+    n = z.numel()
+    assert abs(float(z.mean())) < 5 / math.sqrt(n)
+    assert abs(float(z.var()) - 1) < 5 * math.sqrt(2 / n)
+    assert abs(float((z**3).mean())) < 5 * math.sqrt(15 / n)  # skewness
+    assert abs(float((z**4).mean()) - 3) < 5 * math.sqrt(96 / n)  # kurtosis
+    # the CDF at a few points (Kolmogorov-Smirnov-style bound)
+    zs = torch.sort(z).values
+    for x in (-2.0, -1.0, 0.0, 0.5, 1.5, 3.0):
+        emp = float(torch.searchsorted(zs, torch.tensor(x, dtype=torch.float64))) / n
+        assert abs(emp - 0.5 * (1 + math.erf(x / math.sqrt(2)))) < 2e-3
+    for lag in (1, 16, 64):  # no correlation within and across lanes / groups
+        assert abs(float((z[:-lag] * z[lag:]).mean())) < 5 / math.sqrt(n)
+    other = kl_noise(8, (1 << 20,), like).double()
+    assert abs(float((z * other).mean())) < 5 / math.sqrt(n)
+    assert torch.equal(kl_noise(7, (1 << 20,), like).double(), z)  # same key, same noise
+
+
+def test_mc_kl_draws_one_key_from_the_generator():
+    from skimo_cli.engine.distributions import TanhNormal, draw_key, mc_kl
+
+    p = TanhNormal(torch.zeros(4, 3), torch.ones(4, 3))
+    q = TanhNormal(torch.full((4, 3), 0.5), torch.full((4, 3), 2.0))
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    kl = mc_kl(p, q, 50, g1)
+    draw_key(g2)  # the same consumption: one int64 draw
+    assert torch.equal(g1.get_state(), g2.get_state())
+    torch.testing.assert_close(kl, mc_kl(p, q, 50, torch.Generator().manual_seed(3)))

@@ -15,6 +15,7 @@
  * torch.expm1 over the whole float range.
  */
 
+#include <math.h>
 #include <stdint.h>
 #include <string.h>
 
@@ -276,8 +277,6 @@ static inline __m512 round_trip_512(__m512 x, __mmask16 *inside) {
     __m512 h = _mm512_mul_ps(_mm512_set1_ps(0.5f), log1p_512(u));
     return _mm512_or_ps(h, _mm512_and_ps(sign, x)); /* sign of x */
 }
-#else
-#include <math.h>
 #endif
 
 #ifdef __AVX512F__
@@ -576,5 +575,170 @@ void skimo_bias_elu(float *y, long ne, long m, long n, const float *bias) {
             }
 #endif
         }
+    }
+}
+
+/* ---------------------------------------------------------------------------------------------
+ * Standard normals from a 64-bit key (the Monte-Carlo KL's noise, distributions.kl_noise):
+ * Philox4x32-10 (Salmon et al., SC 2011: counter-based, the generator of cuRAND and JAX) and
+ * the Box-Muller transform. Normal n of the stream is defined by its index alone:
+ *   g = n / 64, l = n % 16, j = (n % 64) / 16, block b = 16 g + l,
+ *   (r0, r1, r2, r3) = Philox4x32-10(counter (b_lo, b_hi, 0, 0), key (k_lo, k_hi)),
+ *   j = 0, 1: cos / sin of the pair (r0, r1); j = 2, 3: of (r2, r3), where a pair (a, c) gives
+ *   rho = sqrt(-2 ln u1), u1 = ((a >> 8) + 1) 2^-24 in (0, 1], theta = 2 pi (c >> 8) 2^-24,
+ *   and the normals rho cos(theta), rho sin(theta).
+ * So 16 lanes of Philox give 64 consecutive normals (four vector stores). The AVX-512 loop and
+ * the plain C loop produce the same 32-bit words; their normals differ by float rounding only
+ * (tests check both against a float64 reference of the same definition).
+ */
+#define PHILOX_M0 0xD2511F53u
+#define PHILOX_M1 0xCD9E8D57u
+#define PHILOX_W0 0x9E3779B9u
+#define PHILOX_W1 0xBB67AE85u
+
+static inline void philox_scalar(uint32_t c[4], uint32_t k0, uint32_t k1) {
+    for (int r = 0; r < 10; r++) {
+        uint64_t p0 = (uint64_t)PHILOX_M0 * c[0], p1 = (uint64_t)PHILOX_M1 * c[2];
+        uint32_t h0 = (uint32_t)(p0 >> 32), l0 = (uint32_t)p0;
+        uint32_t h1 = (uint32_t)(p1 >> 32), l1 = (uint32_t)p1;
+        uint32_t n0 = h1 ^ c[1] ^ k0, n2 = h0 ^ c[3] ^ k1;
+        c[0] = n0, c[1] = l1, c[2] = n2, c[3] = l0;
+        k0 += PHILOX_W0, k1 += PHILOX_W1;
+    }
+}
+
+#ifdef __AVX512F__
+/* hi and lo 32 bits of a * m for 16 unsigned 32-bit lanes */
+static inline void mulhilo_512(__m512i a, __m512i m, __m512i *hi, __m512i *lo) {
+    __m512i even = _mm512_mul_epu32(a, m);                                         /* lanes 0,2,.. */
+    __m512i odd = _mm512_mul_epu32(_mm512_srli_epi64(a, 32), _mm512_srli_epi64(m, 32)); /* 1,3,.. */
+    *lo = _mm512_mask_blend_epi32(0xAAAA, even, _mm512_slli_epi64(odd, 32));
+    *hi = _mm512_mask_blend_epi32(0xAAAA, _mm512_srli_epi64(even, 32), odd);
+}
+
+static inline void philox_512(__m512i c[4], uint32_t k0, uint32_t k1) {
+    const __m512i m0 = _mm512_set1_epi32((int)PHILOX_M0), m1 = _mm512_set1_epi32((int)PHILOX_M1);
+    for (int r = 0; r < 10; r++) {
+        __m512i h0, l0, h1, l1;
+        mulhilo_512(c[0], m0, &h0, &l0);
+        mulhilo_512(c[2], m1, &h1, &l1);
+        __m512i n0 = _mm512_xor_si512(_mm512_xor_si512(h1, c[1]), _mm512_set1_epi32((int)k0));
+        __m512i n2 = _mm512_xor_si512(_mm512_xor_si512(h0, c[3]), _mm512_set1_epi32((int)k1));
+        c[0] = n0, c[1] = l1, c[2] = n2, c[3] = l0;
+        k0 += PHILOX_W0, k1 += PHILOX_W1;
+    }
+}
+
+/* log(w) for w in (0, 1] (normal floats): w = 2^e m, m in [sqrt(1/2), sqrt(2)) */
+static inline __m512 log_512(__m512 w) {
+    const __m512 one = _mm512_set1_ps(1.0f);
+    __m512 e = _mm512_getexp_ps(w);
+    __m512 m = _mm512_getmant_ps(w, _MM_MANT_NORM_1_2, _MM_MANT_SIGN_zero);
+    __mmask16 big = _mm512_cmp_ps_mask(m, _mm512_set1_ps(1.41421356f), _CMP_GT_OQ);
+    m = _mm512_mask_mul_ps(m, big, m, _mm512_set1_ps(0.5f));
+    e = _mm512_mask_add_ps(e, big, e, one);
+    __m512 f = _mm512_sub_ps(m, one);
+    __m512 s = _mm512_div_ps(f, _mm512_add_ps(f, _mm512_set1_ps(2.0f)));
+    __m512 z = _mm512_mul_ps(s, s);
+    __m512 r = _mm512_set1_ps(2.0f / 9.0f);
+    r = _mm512_fmadd_ps(r, z, _mm512_set1_ps(2.0f / 7.0f));
+    r = _mm512_fmadd_ps(r, z, _mm512_set1_ps(2.0f / 5.0f));
+    r = _mm512_fmadd_ps(r, z, _mm512_set1_ps(2.0f / 3.0f));
+    r = _mm512_mul_ps(r, z);
+    __m512 logm = _mm512_fnmadd_ps(s, _mm512_sub_ps(f, r), f);
+    return _mm512_fmadd_ps(e, _mm512_set1_ps(LN2_HI), _mm512_fmadd_ps(e, _mm512_set1_ps(LN2_LO), logm));
+}
+
+/* sin and cos of t = 2 pi u, u in [0, 1): quadrant q = round(4u), x = 2 pi (u - q/4) in
+ * [-pi/4, pi/4] (u - q/4 is exact), Taylor polynomials (sin to x^11, cos to x^12: truncation
+ * below 2e-10), then the quadrant's rotation. */
+static inline void sincos2pi_512(__m512 u, __m512 *sn, __m512 *cs) {
+    __m512 q = _mm512_roundscale_ps(_mm512_mul_ps(u, _mm512_set1_ps(4.0f)),
+                                    _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    __m512 x = _mm512_mul_ps(_mm512_fnmadd_ps(q, _mm512_set1_ps(0.25f), u),
+                             _mm512_set1_ps(6.28318530717958648f));
+    __m512 z = _mm512_mul_ps(x, x);
+    __m512 ps = _mm512_set1_ps(-1.0f / 39916800.0f);
+    ps = _mm512_fmadd_ps(ps, z, _mm512_set1_ps(1.0f / 362880.0f));
+    ps = _mm512_fmadd_ps(ps, z, _mm512_set1_ps(-1.0f / 5040.0f));
+    ps = _mm512_fmadd_ps(ps, z, _mm512_set1_ps(1.0f / 120.0f));
+    ps = _mm512_fmadd_ps(ps, z, _mm512_set1_ps(-1.0f / 6.0f));
+    __m512 s = _mm512_fmadd_ps(_mm512_mul_ps(ps, z), x, x);
+    __m512 pc = _mm512_set1_ps(1.0f / 479001600.0f);
+    pc = _mm512_fmadd_ps(pc, z, _mm512_set1_ps(-1.0f / 3628800.0f));
+    pc = _mm512_fmadd_ps(pc, z, _mm512_set1_ps(1.0f / 40320.0f));
+    pc = _mm512_fmadd_ps(pc, z, _mm512_set1_ps(-1.0f / 720.0f));
+    pc = _mm512_fmadd_ps(pc, z, _mm512_set1_ps(1.0f / 24.0f));
+    pc = _mm512_fmadd_ps(pc, z, _mm512_set1_ps(-0.5f));
+    __m512 c = _mm512_fmadd_ps(pc, z, _mm512_set1_ps(1.0f));
+    __m512i qi = _mm512_and_si512(_mm512_cvtps_epi32(q), _mm512_set1_epi32(3));
+    __mmask16 swap = _mm512_test_epi32_mask(qi, _mm512_set1_epi32(1));          /* q = 1, 3 */
+    __mmask16 neg_s = _mm512_cmpge_epi32_mask(qi, _mm512_set1_epi32(2));       /* q = 2, 3 */
+    __mmask16 neg_c = _mm512_cmpeq_epi32_mask(qi, _mm512_set1_epi32(1)) |
+                      _mm512_cmpeq_epi32_mask(qi, _mm512_set1_epi32(2));       /* q = 1, 2 */
+    __m512 s2 = _mm512_mask_blend_ps(swap, s, c), c2 = _mm512_mask_blend_ps(swap, c, s);
+    const __m512 sign = _mm512_set1_ps(-0.0f);
+    *sn = _mm512_mask_xor_ps(s2, neg_s, s2, sign);
+    *cs = _mm512_mask_xor_ps(c2, neg_c, c2, sign);
+}
+
+static inline void box_muller_512(__m512i a, __m512i c, __m512 *z0, __m512 *z1) {
+    const __m512 scale = _mm512_set1_ps(5.9604644775390625e-08f); /* 2^-24 */
+    __m512 u1 = _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_add_epi32(_mm512_srli_epi32(a, 8),
+                                                                  _mm512_set1_epi32(1))), scale);
+    __m512 u2 = _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_srli_epi32(c, 8)), scale);
+    __m512 rho = _mm512_sqrt_ps(_mm512_mul_ps(_mm512_set1_ps(-2.0f), log_512(u1)));
+    __m512 sn, cs;
+    sincos2pi_512(u2, &sn, &cs);
+    *z0 = _mm512_mul_ps(rho, cs);
+    *z1 = _mm512_mul_ps(rho, sn);
+}
+#endif
+
+static inline void box_muller_scalar(uint32_t a, uint32_t c, float *z0, float *z1) {
+    float u1 = (float)((a >> 8) + 1u) * 5.9604644775390625e-08f;
+    float u2 = (float)(c >> 8) * 5.9604644775390625e-08f;
+    float rho = sqrtf(-2.0f * logf(u1));
+    float t = 6.28318530717958648f * u2;
+    *z0 = rho * cosf(t);
+    *z1 = rho * sinf(t);
+}
+
+/* out[0..n) = the normals 0..n-1 of key (k0 = low 32 bits, k1 = high) */
+void skimo_kl_normal(uint32_t k0, uint32_t k1, long n, float *out) {
+    for (long g = 0; g * 64 < n; g++) {
+        long left = n - g * 64;
+#ifdef __AVX512F__
+        uint64_t b0 = (uint64_t)g * 16;
+        __m512i lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+        __m512i c[4];
+        /* counter (b_lo, b_hi, 0, 0) with b = b0 + lane; b0 is a multiple of 16 */
+        c[0] = _mm512_add_epi32(_mm512_set1_epi32((int)(uint32_t)b0), lane);
+        c[1] = _mm512_set1_epi32((int)(uint32_t)(b0 >> 32));
+        c[2] = _mm512_setzero_si512();
+        c[3] = _mm512_setzero_si512();
+        philox_512(c, k0, k1);
+        __m512 z[4];
+        box_muller_512(c[0], c[1], &z[0], &z[1]);
+        box_muller_512(c[2], c[3], &z[2], &z[3]);
+        for (int j = 0; j < 4; j++) {
+            long off = left - 16 * j;
+            if (off <= 0) break;
+            _mm512_mask_storeu_ps(out + g * 64 + 16 * j, tail_mask(off), z[j]);
+        }
+#else
+        for (int l = 0; l < 16; l++) {
+            uint64_t b = (uint64_t)g * 16 + (uint64_t)l;
+            uint32_t c[4] = {(uint32_t)b, (uint32_t)(b >> 32), 0u, 0u};
+            philox_scalar(c, k0, k1);
+            float z[4];
+            box_muller_scalar(c[0], c[1], &z[0], &z[1]);
+            box_muller_scalar(c[2], c[3], &z[2], &z[3]);
+            for (int j = 0; j < 4; j++) {
+                long idx = 16 * j + l;
+                if (idx < left) out[g * 64 + idx] = z[j];
+            }
+        }
+#endif
     }
 }

@@ -27,6 +27,14 @@ identities:
    (``native.try_round_trip_moments``: the same float32 round trip, its tanh and atanh within
    ~2 ulp, the clamp decisions those of a correctly rounded tanh); elsewhere PyTorch ops.
 
+*The noise of* ``mc_kl``: one 63-bit key drawn from the caller's generator, then the K x ...
+standard normals of that key's stream (:func:`kl_noise`): Philox4x32-10, the counter-based
+generator of cuRAND and JAX, and Box-Muller, each normal a function of (key, index) alone
+(``_native.c`` states the exact definition). The native kernel writes 1.28 M of them in ~1.3 ms
+where ``torch.randn`` (mt19937, one thread) took ~7 ms; without it the same stream comes from
+PyTorch integer ops (the same 32-bit words, the normals equal to float rounding) on any device.
+Same generator state -> same key -> same noise, on every machine.
+
 The pre-training loss draws *one* [K, ..., D] noise tensor for the skill posterior q and uses
 its moments for both KLs that sample from q (KL(q || N(0, I)) and KL(sg q || prior)); see
 ``losses.py``. ``analytic=True`` offers the closed-form KL of the base Gaussians (the
@@ -53,6 +61,60 @@ def standard_normal(shape: tuple[int, ...], generator: torch.Generator, like: Te
     """
     eps = torch.randn(shape, generator=generator, dtype=like.dtype, device=generator.device)
     return eps.to(like.device, non_blocking=True)
+
+
+def draw_key(generator: torch.Generator) -> int:
+    """One key in [0, 2^63 - 1) from ``generator`` (one int64 draw on its device)."""
+    return int(torch.randint(0, 2**63 - 1, (), generator=generator, device=generator.device))
+
+
+_PHILOX_M = (0xD2511F53, 0xCD9E8D57)
+_PHILOX_W = (0x9E3779B9, 0xBB67AE85)
+_M32 = 0xFFFFFFFF
+
+
+def _philox_words(key: int, blocks: int, device: torch.device) -> list[Tensor]:
+    """Philox4x32-10 of counters (b, 0, 0, 0), b < blocks, with PyTorch int64 ops: the four
+    32-bit words [blocks] each. int64 products of two 32-bit values wrap modulo 2^64, so their
+    low and high halves are exact after masking."""
+    b = torch.arange(blocks, dtype=torch.int64, device=device)
+    c0, c1 = b & _M32, b >> 32
+    c2, c3 = torch.zeros_like(b), torch.zeros_like(b)
+    k0, k1 = key & _M32, key >> 32
+    for _ in range(10):
+        p0, p1 = c0 * _PHILOX_M[0], c2 * _PHILOX_M[1]
+        h0, l0 = (p0 >> 32) & _M32, p0 & _M32
+        h1, l1 = (p1 >> 32) & _M32, p1 & _M32
+        c0, c1, c2, c3 = h1 ^ c1 ^ k0, l1, h0 ^ c3 ^ k1, l0
+        k0, k1 = (k0 + _PHILOX_W[0]) & _M32, (k1 + _PHILOX_W[1]) & _M32
+    return [c0, c1, c2, c3]
+
+
+def _box_muller(a: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
+    """rho cos(theta), rho sin(theta) from two 32-bit words (as in _native.c)."""
+    u1 = ((a >> 8) + 1).to(torch.float32) * 2.0**-24  # (0, 1]
+    u2 = (c >> 8).to(torch.float32) * 2.0**-24  # [0, 1)
+    rho = torch.sqrt(-2.0 * torch.log(u1))
+    theta = (2.0 * math.pi) * u2
+    return rho * torch.cos(theta), rho * torch.sin(theta)
+
+
+def kl_noise(key: int, shape: tuple[int, ...], like: Tensor) -> Tensor:
+    """Standard normals [*shape] of ``key``'s stream (module docstring), with the dtype and
+    device of ``like``. Normal n = 64 g + 16 j + l comes from Philox block 16 g + l: its words
+    (r0, r1) for j = 0, 1 (cos, sin), (r2, r3) for j = 2, 3. The native kernel on CPU; the same
+    stream in PyTorch ops elsewhere."""
+    n = math.prod(shape)
+    if like.device.type == "cpu":
+        out = torch.empty(shape, dtype=torch.float32)
+        if native.try_kl_normal(key, out):
+            return out if like.dtype == torch.float32 else out.to(like.dtype)
+    groups = -(-n // 64)
+    r = [w.view(groups, 16) for w in _philox_words(key, 16 * groups, like.device)]
+    z0, z1 = _box_muller(r[0], r[1])
+    z2, z3 = _box_muller(r[2], r[3])
+    z = torch.stack([z0, z1, z2, z3], dim=1).reshape(-1)[:n]  # [G, 4, 16]: n = 64g + 16j + l
+    return z.view(shape).to(like.dtype)
 
 
 class TanhNormal:
@@ -273,12 +335,13 @@ def mc_kl(
     """KL(p || q) between TanhNormals: [...] (summed over D), optionally clipped to +-max.
 
     Monte-Carlo with ``num_samples`` reparameterised samples from p (gradients flow through the
-    samples), or the base-Gaussian closed form with ``analytic=True``.
+    samples; their noise is :func:`kl_noise` of one :func:`draw_key` from ``generator``), or
+    the base-Gaussian closed form with ``analytic=True`` (draws nothing).
     """
     if analytic:
         kl = analytic_kl(p, q)
-    else:
-        noise = standard_normal((num_samples, *p.loc.shape), generator, p.loc)
+    else:  # one key from the generator, then its stream (module docstring)
+        noise = kl_noise(draw_key(generator), (num_samples, *p.loc.shape), p.loc)
         kl = kl_from_moments(sample_moments(p, noise), p, q)
     if max_divergence is not None:
         kl = torch.clamp(kl, -max_divergence, max_divergence)

@@ -4,7 +4,8 @@ Why: at the planner's sizes (feature-major [128, 512] activations, ~27 M ELU val
 plan) eager PyTorch spends about as long on ELU (exp, -1, clamp: three passes) and LayerNorm +
 tanh (seven ops) as on a third of the matmuls. ``_native.c`` does each in one vectorised pass,
 and the Monte-Carlo KL's round trip over its 100 samples (``distributions._RoundTripMoments``,
-~20 ops over [K, ..., D] in PyTorch) as well.
+~20 ops over [K, ..., D] in PyTorch) as well; it also generates the KL's noise (Philox4x32-10 +
+Box-Muller, ``distributions.kl_noise``), ~5x faster than ``torch.randn``.
 
 How: the first call compiles ``_native.c`` with the system C compiler (``$SKIMO_NATIVE_CC``,
 else ``$CC``, else ``cc`` / ``gcc`` / ``clang`` on PATH) for this CPU (``-march=native``) into
@@ -145,6 +146,13 @@ def _bind(lib: ctypes.CDLL) -> None:
     lib.skimo_critic_in_bwd.restype = None
     lib.skimo_bias_elu.argtypes = [ctypes.c_void_p] + [ctypes.c_long] * 3 + [ctypes.c_void_p]
     lib.skimo_bias_elu.restype = None
+    lib.skimo_kl_normal.argtypes = [
+        ctypes.c_uint32,
+        ctypes.c_uint32,
+        ctypes.c_long,
+        ctypes.c_void_p,
+    ]
+    lib.skimo_kl_normal.restype = None
 
 
 def _self_check(lib: ctypes.CDLL) -> str | None:
@@ -175,6 +183,17 @@ def _self_check(lib: ctypes.CDLL) -> str | None:
     if not torch.allclose(stats[:3], ref, rtol=1e-4, atol=1e-4):
         worst = float((stats[:3] - ref).abs().max())
         return f"the MC-KL round trip differs from PyTorch by {worst:.3g}"
+    # the KL's noise: 100 normals of one key against the PyTorch-ops implementation
+    from skimo_cli.engine import distributions  # (imports this module: only at call time)
+
+    key, z = 0x0123456789ABCDEF, torch.empty(100)
+    lib.skimo_kl_normal(key & 0xFFFFFFFF, key >> 32, 100, z.data_ptr())
+    r = [w.view(2, 16) for w in distributions._philox_words(key, 32, torch.device("cpu"))]
+    ref = torch.stack(
+        [*distributions._box_muller(r[0], r[1]), *distributions._box_muller(r[2], r[3])], 1
+    )
+    if not torch.allclose(z, ref.reshape(-1)[:100], rtol=1e-5, atol=1e-5):
+        return "the KL noise generator differs from its PyTorch-ops definition"
     return None
 
 
@@ -506,4 +525,16 @@ def try_critic_in_bwd(
         g.data_ptr(), t.data_ptr(), xhat.data_ptr(), rstd.data_ptr(), m, e, u, lnw.data_ptr(),
         gy.data_ptr(), gy.stride(0), dbias.data_ptr(), dlnw.data_ptr(), dlnb.data_ptr(),
     )  # fmt: skip
+    return True
+
+
+def try_kl_normal(key: int, out: Tensor) -> bool:
+    """out = the first ``out.numel()`` standard normals of ``key``'s Philox4x32-10 / Box-Muller
+    stream (``distributions.kl_noise`` defines it) in one native pass; False (nothing written)
+    without the library or for an out other than a contiguous float32 CPU tensor. The AVX-512
+    build writes 64 normals per Philox call; the plain C loop gives the same 32-bit words."""
+    lib = library()
+    if lib is None or not _flat(out) or not 0 <= key < 2**64:
+        return False
+    lib.skimo_kl_normal(key & 0xFFFFFFFF, key >> 32, out.numel(), out.data_ptr())
     return True

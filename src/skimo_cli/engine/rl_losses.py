@@ -72,9 +72,10 @@ sac=true``). With s_t = preprocess(obs_t) and the observation critic Q(s, z)
 The schema requires N = 1 (``rl.planning_horizon``) with ``rl.sac``; the formulas hold for any N.
 
 Randomness contract (tests reproduce it): ``model_loss`` draws one [B, N, Z] normal for a'
-(then, with ``prior_reg_critic``, the [K, B, N, Z] KL samples); ``actor_loss`` draws one
-[N, B, Z] normal for a_t (slice t at step t) and then the [K, B, N, Z] KL samples
-(K = ``model.config.kl_samples``). All draws are on the generator's device.
+(then, with ``prior_reg_critic``, the KL's key); ``actor_loss`` draws one [N, B, Z] normal for
+a_t (slice t at step t) and then the KL's key. A KL's [K, B, N, Z] samples
+(K = ``model.config.kl_samples``) are the stream of that one key (``distributions.mc_kl``,
+``kl_noise``). All draws are on the generator's device.
 """
 
 from __future__ import annotations
