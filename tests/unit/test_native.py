@@ -551,9 +551,21 @@ def test_kl_noise_every_implementation_gives_the_stream(n, monkeypatch, tmp_path
     port = torch.empty(n)
     lib.skimo_kl_normal(key & _M32, key >> 32, n, port.data_ptr())
     torch.testing.assert_close(port.double(), ref, atol=5e-6, rtol=1e-5)
-    monkeypatch.setattr(native, "try_kl_normal", lambda *a, **k: False)  # PyTorch integer ops
-    torch.testing.assert_close(kl_noise(key, (n,), like).double(), ref, atol=5e-6, rtol=1e-5)
-    torch.testing.assert_close(kl_noise(key, (n,), like.double()), ref, atol=5e-6, rtol=1e-5)
+    # the PyTorch integer ops (what a GPU runs), on this CPU
+    from skimo_cli.engine.distributions import philox_normal
+
+    torch.testing.assert_close(philox_normal(key, n, "cpu").double(), ref, atol=5e-6, rtol=1e-5)
+    torch.testing.assert_close(kl_noise(key, (n,), like.double()), ref, atol=1e-6, rtol=1e-6)
+
+
+def test_kl_noise_without_the_native_library_is_torch_randn_seeded_with_the_key(monkeypatch):
+    from skimo_cli.engine.distributions import kl_noise
+
+    monkeypatch.setattr(native, "try_kl_normal", lambda *a, **k: False)
+    got = kl_noise(42, (3, 5), torch.zeros(1))
+    assert torch.equal(got, torch.randn((3, 5), generator=torch.Generator().manual_seed(42)))
+    assert torch.equal(kl_noise(42, (3, 5), torch.zeros(1)), got)
+    assert kl_noise(42, (3, 5), torch.zeros(1, dtype=torch.float64)).dtype == torch.float64
 
 
 def test_kl_noise_is_standard_normal_and_keys_are_independent():

@@ -31,9 +31,10 @@ identities:
 standard normals of that key's stream (:func:`kl_noise`): Philox4x32-10, the counter-based
 generator of cuRAND and JAX, and Box-Muller, each normal a function of (key, index) alone
 (``_native.c`` states the exact definition). The native kernel writes 1.28 M of them in ~1.3 ms
-where ``torch.randn`` (mt19937, one thread) took ~7 ms; without it the same stream comes from
-PyTorch integer ops (the same 32-bit words, the normals equal to float rounding) on any device.
-Same generator state -> same key -> same noise, on every machine.
+where ``torch.randn`` (mt19937, one thread) took ~7 ms; on GPUs the same stream comes from
+PyTorch integer ops (the same 32-bit words, the normals equal to float rounding). Same generator
+state -> same key -> same noise. Only a CPU without the native library (no C compiler) draws
+other numbers: ``torch.randn`` seeded with the key (:func:`kl_noise`).
 
 The pre-training loss draws *one* [K, ..., D] noise tensor for the skill posterior q and uses
 its moments for both KLs that sample from q (KL(q || N(0, I)) and KL(sg q || prior)); see
@@ -99,22 +100,34 @@ def _box_muller(a: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
     return rho * torch.cos(theta), rho * torch.sin(theta)
 
 
+def philox_normal(key: int, n: int, device: torch.device | str) -> Tensor:
+    """The first ``n`` normals of ``key``'s stream in PyTorch integer ops, float32 [n] on
+    ``device``: normal 64 g + 16 j + l comes from Philox block 16 g + l, its words (r0, r1) for
+    j = 0, 1 (cos, sin) and (r2, r3) for j = 2, 3 (the definition in ``_native.c``)."""
+    groups = -(-n // 64)
+    r = [w.view(groups, 16) for w in _philox_words(key, 16 * groups, torch.device(device))]
+    z0, z1 = _box_muller(r[0], r[1])
+    z2, z3 = _box_muller(r[2], r[3])
+    return torch.stack([z0, z1, z2, z3], dim=1).reshape(-1)[:n]  # [G, 4, 16] -> n order
+
+
 def kl_noise(key: int, shape: tuple[int, ...], like: Tensor) -> Tensor:
-    """Standard normals [*shape] of ``key``'s stream (module docstring), with the dtype and
-    device of ``like``. Normal n = 64 g + 16 j + l comes from Philox block 16 g + l: its words
-    (r0, r1) for j = 0, 1 (cos, sin), (r2, r3) for j = 2, 3. The native kernel on CPU; the same
-    stream in PyTorch ops elsewhere."""
+    """Standard normals [*shape] for ``key`` with the dtype and device of ``like``.
+
+    CPU: ``key``'s Philox stream from the native kernel (module docstring); without the native
+    library, ``torch.randn`` from a CPU generator seeded with ``key`` instead (the same
+    distribution, other numbers: the stream in integer ops would cost ~10x ``torch.randn`` on a
+    CPU). Other devices: the Philox stream in PyTorch ops (:func:`philox_normal`), so a GPU run
+    draws the numbers the CPU kernel does.
+    """
     n = math.prod(shape)
     if like.device.type == "cpu":
         out = torch.empty(shape, dtype=torch.float32)
         if native.try_kl_normal(key, out):
             return out if like.dtype == torch.float32 else out.to(like.dtype)
-    groups = -(-n // 64)
-    r = [w.view(groups, 16) for w in _philox_words(key, 16 * groups, like.device)]
-    z0, z1 = _box_muller(r[0], r[1])
-    z2, z3 = _box_muller(r[2], r[3])
-    z = torch.stack([z0, z1, z2, z3], dim=1).reshape(-1)[:n]  # [G, 4, 16]: n = 64g + 16j + l
-    return z.view(shape).to(like.dtype)
+        seeded = torch.Generator().manual_seed(key)
+        return torch.randn(shape, generator=seeded, dtype=like.dtype)
+    return philox_normal(key, n, like.device).view(shape).to(like.dtype)
 
 
 class TanhNormal:
