@@ -17,7 +17,8 @@ microseconds per call and nanoseconds per value, with 1 and 2 torch threads:
   the Monte-Carlo KL's round trip and moments over K = 100 samples of [128, 10, 10] (the
   actor's KL, with the gradient statistics), the twin Q's input block (bias, LayerNorm,
   affine, tanh) forward + backward over 1,280 rows including its two matmuls, and the heads'
-  in-place bias + ELU on [2, 1280, 128].
+  in-place bias + ELU on [2, 1280, 128]; and the KL's noise, 1.28 M standard normals of one
+  key (Philox4x32-10 + Box-Muller) against ``torch.randn``.
 
 Each kernel is called directly, whatever the thread rule of ``native`` would choose; the table
 says which one that rule picks. The JSON records the kernels' status line.
@@ -214,6 +215,14 @@ def worker(threads: int) -> dict:
     add("bias+elu [2,1280,128]", yb.numel(), "native", _best_us(bias_nat, 1000) - base, rule)
     add("bias+elu [2,1280,128]", yb.numel(), "pytorch 4 passes",
         _best_us(bias_torch, 1000) - base, not rule)  # fmt: skip
+
+    # the KL's noise: 1.28 M standard normals of a key against torch.randn (mt19937)
+    knoise = torch.empty(100, 128, 10, 10)
+    gen = torch.Generator().manual_seed(0)
+    add("kl noise 1.28 M normals", knoise.numel(), "native",
+        _best_us(lambda: native.try_kl_normal(12345, knoise), 20), True)  # fmt: skip
+    add("kl noise 1.28 M normals", knoise.numel(), "torch.randn",
+        _best_us(lambda: torch.randn(knoise.shape, generator=gen, out=knoise), 20), False)  # fmt: skip
     return {"threads": threads, "native_kernels": native.status(), "rows": rows}
 
 
