@@ -471,6 +471,15 @@ void skimo_critic_in_fwd(const float *y, long ldy, long m, long ne, long u, cons
  *   a = g (1 - t^2), gx = a lnw, gv = rstd (gx - mean_u gx - xhat mean_u(gx xhat))
  * into gy[r, e*u : (e+1)*u] (row stride ldg), and the parameter gradients summed over rows:
  * dbias[e] = sum_r gv, dlnw[e] = sum_r a xhat, dlnb[e] = sum_r a (all [ne, u], overwritten). */
+#ifdef __AVX512F__
+/* g (1 - t^2): the gradient through tanh from its output t (recomputed in the second pass
+ * instead of stored) */
+static inline __m512 through_tanh_512(const float *g, const float *t) {
+    __m512 tv = V16(t);
+    return _mm512_mul_ps(V16(g), _mm512_fnmadd_ps(tv, tv, _mm512_set1_ps(1.0f)));
+}
+#endif
+
 void skimo_critic_in_bwd(const float *g, const float *t, const float *xhat, const float *rstd,
                          long m, long ne, long u, const float *lnw, float *gy, long ldg,
                          float *dbias, float *dlnw, float *dlnb) {
@@ -491,9 +500,7 @@ void skimo_critic_in_bwd(const float *g, const float *t, const float *xhat, cons
                 for (int i = 0; i < CR_ROWS; i++) {
                     if (i >= nr) break;
                     long o = (e * m + r0 + i) * u + j;
-                    __m512 tv = V16(t + o), xv = V16(xhat + o);
-                    __m512 dt = _mm512_fnmadd_ps(tv, tv, _mm512_set1_ps(1.0f)); /* 1 - t^2 */
-                    __m512 a = _mm512_mul_ps(V16(g + o), dt);
+                    __m512 xv = V16(xhat + o), a = through_tanh_512(g + o, t + o);
                     dwj = _mm512_fmadd_ps(a, xv, dwj);
                     dlj = _mm512_add_ps(a, dlj);
                     __m512 gx = _mm512_mul_ps(a, wj);
@@ -512,9 +519,7 @@ void skimo_critic_in_bwd(const float *g, const float *t, const float *xhat, cons
                 for (int i = 0; i < CR_ROWS; i++) {
                     if (i >= nr) break;
                     long o = (e * m + r0 + i) * u + j;
-                    __m512 tv = V16(t + o), xv = V16(xhat + o);
-                    __m512 dt = _mm512_fnmadd_ps(tv, tv, _mm512_set1_ps(1.0f)); /* 1 - t^2 */
-                    __m512 a = _mm512_mul_ps(V16(g + o), dt);
+                    __m512 xv = V16(xhat + o), a = through_tanh_512(g + o, t + o);
                     __m512 gx = _mm512_mul_ps(a, wj);
                     __m512 cgx = _mm512_sub_ps(_mm512_sub_ps(gx, _mm512_set1_ps(m1[i])),
                                                _mm512_mul_ps(xv, _mm512_set1_ps(m2[i])));
