@@ -42,8 +42,6 @@ CASES = {
     "maze": ("maze", []),
     "kitchen": ("kitchen", []),
     "maze+official": ("maze", ["official"]),
-    # Experiment, not the shipped code: the critics' ELU with an output-form backward (a
-    # proposed nets.py change; its forward is nets' formula, bit for bit).
 }
 
 

@@ -120,14 +120,13 @@ def kl_noise(key: int, shape: tuple[int, ...], like: Tensor) -> Tensor:
     CPU). Other devices: the Philox stream in PyTorch ops (:func:`philox_normal`), so a GPU run
     draws the numbers the CPU kernel does.
     """
-    n = math.prod(shape)
     if like.device.type == "cpu":
         out = torch.empty(shape, dtype=torch.float32)
         if native.try_kl_normal(key, out):
             return out if like.dtype == torch.float32 else out.to(like.dtype)
         seeded = torch.Generator().manual_seed(key)
         return torch.randn(shape, generator=seeded, dtype=like.dtype)
-    return philox_normal(key, n, like.device).view(shape).to(like.dtype)
+    return philox_normal(key, math.prod(shape), like.device).view(shape).to(like.dtype)
 
 
 class TanhNormal:

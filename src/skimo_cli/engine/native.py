@@ -188,11 +188,7 @@ def _self_check(lib: ctypes.CDLL) -> str | None:
 
     key, z = 0x0123456789ABCDEF, torch.empty(100)
     lib.skimo_kl_normal(key & 0xFFFFFFFF, key >> 32, 100, z.data_ptr())
-    r = [w.view(2, 16) for w in distributions._philox_words(key, 32, torch.device("cpu"))]
-    ref = torch.stack(
-        [*distributions._box_muller(r[0], r[1]), *distributions._box_muller(r[2], r[3])], 1
-    )
-    if not torch.allclose(z, ref.reshape(-1)[:100], rtol=1e-5, atol=1e-5):
+    if not torch.allclose(z, distributions.philox_normal(key, 100, "cpu"), rtol=1e-5, atol=1e-5):
         return "the KL noise generator differs from its PyTorch-ops definition"
     return None
 
