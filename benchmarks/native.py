@@ -91,7 +91,7 @@ def worker(threads: int) -> dict:
         x0, tmp = x.clone(), torch.empty_like(x)
         lay = native._layout(x)
         numel = x.numel()
-        rule = native._serial(numel)
+        rule = native._native_size_ok(numel)
 
         def nat(x=x, x0=x0, lay=lay):
             x.copy_(x0)
@@ -119,7 +119,7 @@ def worker(threads: int) -> dict:
     grad = torch.randn(1280, 128, generator=g)
     dst = torch.empty_like(grad)
     numel = grad.numel()
-    rule = native._serial(numel)
+    rule = native._native_size_ok(numel)
     add("elu backward [1280,128]", numel, "native",
         _best_us(lambda: lib.skimo_elu_grad(grad.data_ptr(), out.data_ptr(), dst.data_ptr(),
                                             numel), 2000), rule)  # fmt: skip
@@ -139,7 +139,7 @@ def worker(threads: int) -> dict:
     w_col, b_full, eps = w[:, None] * u**0.5, b[:, None].expand(u, m).contiguous(), u * 1e-5
     w_s = (w * u**0.5).contiguous()
     eps_t = torch.tensor(eps)
-    rule = native._serial(y.numel())
+    rule = native._native_size_ok(y.numel())
     add("layernorm+tanh [128,512]", y.numel(), "native",
         _best_us(lambda: native.try_ln_tanh(y, w_s, b, eps, o), 2000), rule)  # fmt: skip
 
@@ -201,7 +201,7 @@ def worker(threads: int) -> dict:
     # the heads' hidden layers: bias + ELU in place on the bmm output
     yb0 = torch.randn(2, 1280, 128, generator=g) * 2
     yb, bb = yb0.clone(), torch.randn(2, 1, 128, generator=g)
-    rule = native._serial(yb.numel())
+    rule = native._native_size_ok(yb.numel())
     base = _best_us(lambda: yb.copy_(yb0), 1000)
 
     def bias_nat():

@@ -154,15 +154,19 @@ def test_elu_gradient_and_forward_match_autograd(one_thread):
 
 
 @needs_native
-def test_single_thread_kernels_leave_big_tensors_to_torch_threads():
+def test_thread_rule_leaves_big_tensors_to_torch_unless_the_kernels_have_threads(monkeypatch):
     before = torch.get_num_threads()
     try:
         big = torch.randn(2 * native.SERIAL_ELEMS_PER_THREAD)
         small = torch.randn(2 * native.SERIAL_ELEMS_PER_THREAD - 1)
+        monkeypatch.setattr(native, "_threaded", False)  # a library running on one thread
         torch.set_num_threads(2)
         assert not native.try_elu_out(big, big.clone())
         assert native.try_elu_out(small, small.clone())
         torch.set_num_threads(1)
+        assert native.try_elu_out(big, big.clone())
+        monkeypatch.setattr(native, "_threaded", True)  # one on torch's threads takes all
+        torch.set_num_threads(2)
         assert native.try_elu_out(big, big.clone())
     finally:
         torch.set_num_threads(before)
@@ -311,7 +315,7 @@ def test_compiler_without_march_native_gets_the_portable_build(fresh_native, mon
     picky.chmod(picky.stat().st_mode | stat.S_IEXEC)
     monkeypatch.setenv(native.ENV_CC, str(picky))
     assert native.library() is not None
-    assert native.status().endswith("pickycc, portable flags)")
+    assert ", pickycc, portable flags, " in native.status()
     built = list(fresh_native.glob("skimo_native-*.so"))
     assert len(built) == 1
     native.reset()  # the next process finds the portable build (its own cache name)
@@ -602,3 +606,213 @@ def test_mc_kl_draws_one_key_from_the_generator():
     draw_key(g2)  # the same consumption: one int64 draw
     assert torch.equal(g1.get_state(), g2.get_state())
     torch.testing.assert_close(kl, mc_kl(p, q, 50, torch.Generator().manual_seed(3)))
+
+
+# -- threads: the kernels on torch's OpenMP threads ---------------------------------------------
+
+needs_threads = pytest.mark.skipif(
+    not native.threaded(), reason=f"the native kernels run on one thread here: {native.status()}"
+)
+
+
+@pytest.fixture
+def restore_threads():
+    before = torch.get_num_threads()
+    yield
+    torch.set_num_threads(before)
+    native.library().skimo_set_parallel(int(native.threaded()))
+
+
+@needs_threads
+def test_big_kernels_run_on_torchs_threads(restore_threads):
+    lib = native.library()
+    for n in (1, 2, 3):  # the team follows torch.set_num_threads: the same OpenMP runtime
+        torch.set_num_threads(n)
+        assert lib.skimo_team_size(1 << 20) == n
+        assert lib.skimo_team_size(64) == 1  # small work stays on the calling thread
+    lib.skimo_set_parallel(0)
+    assert lib.skimo_team_size(1 << 20) == 1
+    assert "torch's threads" in native.status()
+
+
+def _on_every_team(run):
+    """run() with the kernels' threads off, then on 1, 2 and 3 torch threads: the outputs."""
+    lib = native.library()
+    outs = []
+    for parallel, n in ((0, 2), (1, 1), (1, 2), (1, 3)):
+        lib.skimo_set_parallel(parallel)
+        torch.set_num_threads(n)
+        outs.append(run())
+    return outs
+
+
+def _assert_all_equal(outs):
+    for other in outs[1:]:
+        for a, b in zip(outs[0], other, strict=True):
+            assert torch.equal(a, b)
+
+
+@needs_threads
+def test_threaded_kernels_give_the_same_numbers_on_any_team_and_match_the_references(
+    restore_threads,
+):
+    """Sizes above the threading threshold, with tails that are no multiple of the chunks,
+    blocks or vectors: bitwise the same results on any team (the work is always cut in the same
+    pieces), and each against its float64 / PyTorch reference."""
+    lib = native.library()
+    g = torch.Generator().manual_seed(11)
+    x = torch.randn(100003, generator=g) * 4
+
+    def elu_flat():
+        out = torch.empty_like(x)
+        lib.skimo_elu_out(x.data_ptr(), out.data_ptr(), x.numel())
+        return (out,)
+
+    outs = _on_every_team(elu_flat)
+    _assert_all_equal(outs)
+    _assert_ulps(outs[0][0], torch.where(x.double() > 0, x.double(), torch.expm1(x.double())), 4)
+
+    base = torch.randn(3, 300, 130, generator=g) * 3  # a strided view: rows of 100 of 130
+
+    def elu_view():
+        y = base.clone()
+        native.elu_(y[:, :, 10:110])
+        return (y,)
+
+    outs = _on_every_team(elu_view)
+    _assert_all_equal(outs)
+    y = outs[0][0]
+    torch.testing.assert_close(y[:, :, 10:110], F.elu(base[:, :, 10:110]), atol=1e-7, rtol=1e-6)
+    assert torch.equal(y[:, :, :10], base[:, :, :10]) and torch.equal(
+        y[:, :, 110:], base[:, :, 110:]
+    )
+
+    gr, out = torch.randn(100003, generator=g), F.elu(x)
+
+    def elu_grad():
+        dst = torch.empty_like(gr)
+        assert native.try_elu_grad(gr, out, dst)
+        return (dst,)
+
+    outs = _on_every_team(elu_grad)
+    _assert_all_equal(outs)
+    torch.testing.assert_close(
+        outs[0][0], gr * torch.where(x > 0, 1.0, out + 1), atol=1e-7, rtol=1e-6
+    )
+
+    yb, bias = torch.randn(2, 1301, 37, generator=g) * 3, torch.randn(2, 1, 37, generator=g)
+    outs = _on_every_team(lambda: (native.bias_elu_(yb.clone(), bias),))
+    _assert_all_equal(outs)
+    torch.testing.assert_close(
+        outs[0][0].double(), F.elu(yb.double() + bias.double()), atol=1e-7, rtol=1e-6
+    )
+
+    yl = torch.randn(2, 64, 1001, generator=g) * 3
+    yl = yl - yl.mean(-2, keepdim=True)
+    lw, lb = torch.rand(2, 64, generator=g) + 0.5, torch.randn(2, 64, generator=g)
+
+    def ln_tanh():
+        res = torch.empty_like(yl)
+        assert native.try_ln_tanh(yl, (lw * 8).contiguous(), lb, 64e-5, res)
+        return (res,)
+
+    outs = _on_every_team(ln_tanh)
+    _assert_all_equal(outs)
+    torch.testing.assert_close(
+        outs[0][0].double(), _ln_tanh_reference(yl, lw, lb, 1e-5), atol=2e-6, rtol=0
+    )
+
+    if lib.skimo_simd():
+        p, k = 3001, 100
+        loc = (torch.rand(p, generator=g) * 2 - 1) * 3
+        scale = torch.rand(p, generator=g) + 0.01
+        noise = torch.randn(k, p, generator=g)
+        outs = _on_every_team(
+            lambda: (native.try_round_trip_moments(loc, scale, noise, loc, True),)
+        )
+        _assert_all_equal(outs)
+        ops = _rt_moments_torch(loc, scale, noise, loc)
+        assert float((outs[0][0] - ops).abs().mean()) < 2e-5
+
+    key = 0x0FEDCBA987654321
+
+    def noise_():
+        z = torch.empty(100003)
+        assert native.try_kl_normal(key, z)
+        return (z,)
+
+    outs = _on_every_team(noise_)
+    _assert_all_equal(outs)
+    torch.testing.assert_close(outs[0][0].double(), _normals_ref(100003, key), atol=1e-6, rtol=1e-6)
+
+
+@needs_threads
+def test_threaded_critic_block_and_its_row_block_sums(restore_threads):
+    """The critic heads' input block kernels over 1301 rows (21 row blocks, a partial last one):
+    forward and every gradient bitwise the same on any team, and against float64 autograd
+    through F.layer_norm."""
+    g = torch.Generator().manual_seed(12)
+    e, m, u, eps = 2, 1301, 128, 1e-5
+    y = torch.randn(m, e * u, generator=g) * 2
+    bias, lnb = torch.randn(e, u, generator=g) * 0.5, torch.randn(e, u, generator=g) * 0.3
+    lnw = torch.rand(e, u, generator=g) + 0.5
+    up = torch.randn(e, m, u, generator=g)
+
+    def run():
+        out, xhat, rstd = torch.empty(e, m, u), torch.empty(e, m, u), torch.empty(e, m)
+        assert native.try_critic_in_fwd(y, bias, lnw, lnb, eps, out, xhat, rstd)
+        gy, grads = torch.empty(m, e * u), [torch.empty(e, u) for _ in range(3)]
+        assert native.try_critic_in_bwd(up, out, xhat, rstd, lnw, gy, *grads)
+        return (out, gy, *grads)
+
+    outs = _on_every_team(run)
+    _assert_all_equal(outs)
+    y64, b64, w64, l64 = (t.double().requires_grad_(True) for t in (y, bias, lnw, lnb))
+    ref = torch.stack([
+        torch.tanh(F.layer_norm(y64[:, i * u:(i + 1) * u] + b64[i], (u,), eps=eps) * w64[i] + l64[i])
+        for i in range(e)
+    ])  # fmt: skip
+    ref_grads = torch.autograd.grad((ref * up.double()).sum(), [y64, b64, w64, l64])
+    torch.testing.assert_close(outs[0][0].double(), ref, atol=2e-6, rtol=1e-5)
+    for got_g, ref_g in zip(outs[0][1:], ref_grads, strict=True):
+        torch.testing.assert_close(got_g.double(), ref_g, atol=1e-4, rtol=1e-4)
+
+
+@needs_native
+def test_a_library_without_torchs_runtime_runs_on_one_thread(tmp_path):
+    import ctypes
+
+    out = tmp_path / "no_openmp.so"  # built without -fopenmp: no OpenMP runtime at all
+    native._build(native._compiler(), native._flags(), out)
+    lib = ctypes.CDLL(str(out))
+    native._bind(lib)
+    assert lib.skimo_omp_max_threads() == 0 and not native._shares_torch_threads(lib)
+    lib.skimo_set_parallel(1)
+    assert lib.skimo_team_size(1 << 20) == 1
+
+    class OtherRuntime:  # a second OpenMP runtime: its thread count ignores torch's
+        @staticmethod
+        def skimo_omp_max_threads():
+            return 4
+
+    before = torch.get_num_threads()
+    assert not native._shares_torch_threads(OtherRuntime())
+    assert torch.get_num_threads() == before  # the probe puts torch's count back
+
+
+@needs_native
+def test_compiler_without_openmp_gets_a_one_thread_build(fresh_native, monkeypatch, tmp_path):
+    real = native._compiler()
+    plain = tmp_path / "noompcc"
+    plain.write_text(
+        '#!/bin/sh\nfor a in "$@"; do [ "$a" = -fopenmp ] && '
+        "{ echo 'noompcc: error: unsupported option -fopenmp' >&2; exit 1; }; done\n"
+        f'exec "{real}" "$@"\n'
+    )
+    plain.chmod(plain.stat().st_mode | stat.S_IEXEC)
+    monkeypatch.setenv(native.ENV_CC, str(plain))
+    assert native.library() is not None and not native.threaded()
+    assert native.status().endswith("noompcc, -march=native -mprefer-vector-width=512, one thread)")
+    x = torch.randn(1 << 18)
+    assert torch.allclose(native.elu_(x.clone()), F.elu(x), rtol=3e-7, atol=1e-7)
+    assert len(list(fresh_native.glob("skimo_native-*.so"))) == 1

@@ -18,6 +18,47 @@
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+
+/* Threads. Built with -fopenmp, the kernels split their work over an OpenMP team. native.py
+ * switches that on (skimo_set_parallel) only when this library shares PyTorch's OpenMP
+ * runtime -- the team is then torch's own intra-op pool, whose workers are already awake, and
+ * its size follows torch.set_num_threads -- and only for work of at least PAR_MIN elements.
+ * The work is always cut into the same pieces, whatever the team: fixed chunks of PAR_CHUNK
+ * floats (a multiple of every vector width), rows, tiles, and for the one reduction over rows
+ * (the critic block's parameter gradients) fixed row blocks whose partial sums are added in
+ * block order, so every result is the same for any number of threads. */
+static int skimo_par = 0;
+#define PAR_MIN 16384L
+#define PAR_CHUNK 4096L
+#define PAR_ON(work) (skimo_par && (long)(work) >= PAR_MIN)
+
+void skimo_set_parallel(int on) { skimo_par = on; }
+
+/* omp_get_max_threads() of the calling thread, or 0 when built without OpenMP */
+int skimo_omp_max_threads(void) {
+#ifdef _OPENMP
+    return omp_get_max_threads();
+#else
+    return 0;
+#endif
+}
+
+/* The size of the team a kernel over `work` elements runs on (1: the calling thread alone). */
+int skimo_team_size(long work) {
+    int n = 1;
+#pragma omp parallel if (PAR_ON(work))
+    {
+#ifdef _OPENMP
+        if (omp_get_thread_num() == 0) n = omp_get_num_threads();
+#endif
+    }
+    return n;
+}
+
+static inline long min_l(long a, long b) { return a < b ? a : b; }
 
 #define LN2_HI 0.693145751953125f
 #define LN2_LO 1.428606765330187045e-06f
@@ -136,8 +177,21 @@ static inline void elu_row(const float *x, float *y, long m) {
 #endif
 }
 
+/* y = ELU(x) for n contiguous floats (y may be x), in chunks of PAR_CHUNK. */
+void skimo_elu_out(const float *x, float *y, long n) {
+    long nc = (n + PAR_CHUNK - 1) / PAR_CHUNK;
+#pragma omp parallel for schedule(static) if (PAR_ON(n))
+    for (long c = 0; c < nc; c++)
+        elu_row(x + c * PAR_CHUNK, y + c * PAR_CHUNK, min_l(PAR_CHUNK, n - c * PAR_CHUNK));
+}
+
 /* In place ELU (alpha = 1) of x[i0, i1, j], i0 < n0, i1 < n1, j < m (strides s0, s1, 1). */
 void skimo_elu(float *x, long n0, long s0, long n1, long s1, long m) {
+    if ((n1 == 1 || s1 == m) && (n0 == 1 || s0 == n1 * m)) { /* contiguous */
+        skimo_elu_out(x, x, n0 * n1 * m);
+        return;
+    }
+#pragma omp parallel for collapse(2) schedule(static) if (PAR_ON(n0 * n1 * m))
     for (long i0 = 0; i0 < n0; i0++) {
         for (long i1 = 0; i1 < n1; i1++) {
             float *p = x + i0 * s0 + i1 * s1;
@@ -145,9 +199,6 @@ void skimo_elu(float *x, long n0, long s0, long n1, long s1, long m) {
         }
     }
 }
-
-/* y = ELU(x) for n contiguous floats (y may be x). */
-void skimo_elu_out(const float *x, float *y, long n) { elu_row(x, y, n); }
 
 #define LN_BLOCK 256
 
@@ -159,12 +210,15 @@ void skimo_elu_out(const float *x, float *y, long n) { elu_row(x, y, n); }
  * y. Columns go in blocks of LN_BLOCK so the second pass reads y from cache. */
 void skimo_ln_tanh(const float *y, long ne, long sye, long u, long syu, long m, const float *w,
                    const float *b, float eps, float *out, long soe, long sou) {
-    float rs[LN_BLOCK];
+    long nb = (m + LN_BLOCK - 1) / LN_BLOCK;
+#pragma omp parallel for collapse(2) schedule(static) if (PAR_ON(ne * u * m))
     for (long e = 0; e < ne; e++) {
-        const float *ye = y + e * sye;
-        float *oe = out + e * soe;
-        const float *we = w + e * u, *be = b + e * u;
-        for (long j0 = 0; j0 < m; j0 += LN_BLOCK) {
+        for (long jb = 0; jb < nb; jb++) {
+            float rs[LN_BLOCK];
+            const float *ye = y + e * sye;
+            float *oe = out + e * soe;
+            const float *we = w + e * u, *be = b + e * u;
+            long j0 = jb * LN_BLOCK;
             long bw = m - j0 < LN_BLOCK ? m - j0 : LN_BLOCK;
             for (long j = 0; j < bw; j++) rs[j] = 0.0f;
             for (long i = 0; i < u; i++) {
@@ -197,12 +251,21 @@ void skimo_ln_tanh(const float *y, long ne, long sye, long u, long syu, long m, 
 
 /* The ELU backward from its output: dst = g * (1 + min(out, 0)) (ELU'(x) = 1 for x > 0, e^x =
  * out + 1 otherwise), n contiguous floats; dst may be g. */
-void skimo_elu_grad(const float *g, const float *out, float *dst, long n) {
+static inline void elu_grad_run(const float *g, const float *out, float *dst, long n) {
 #pragma omp simd
     for (long j = 0; j < n; j++) {
         float o = out[j];
         float m = o < 0.0f ? o : 0.0f;
         dst[j] = g[j] * m + g[j];
+    }
+}
+
+void skimo_elu_grad(const float *g, const float *out, float *dst, long n) {
+    long nc = (n + PAR_CHUNK - 1) / PAR_CHUNK;
+#pragma omp parallel for schedule(static) if (PAR_ON(n))
+    for (long c = 0; c < nc; c++) {
+        long o = c * PAR_CHUNK;
+        elu_grad_run(g + o, out + o, dst + o, min_l(PAR_CHUNK, n - o));
     }
 }
 
@@ -334,8 +397,11 @@ static inline __attribute__((always_inline)) void rt_tile(
 
 void skimo_rt_moments(const float *loc, const float *scale, const float *noise,
                       const float *center, long k, long p, float *out, int need_grad) {
+    long nt = (p + RT_TILE - 1) / RT_TILE;
 #ifdef __AVX512F__
-    for (long i0 = 0; i0 < p; i0 += RT_TILE) {
+#pragma omp parallel for schedule(static) if (PAR_ON(p * k))
+    for (long it = 0; it < nt; it++) {
+        long i0 = it * RT_TILE;
         long tw = p - i0 < RT_TILE ? p - i0 : RT_TILE;
         if (need_grad)
             rt_tile(loc, scale, noise, center, k, p, out, i0, tw, 1);
@@ -344,7 +410,9 @@ void skimo_rt_moments(const float *loc, const float *scale, const float *noise,
     }
 #else
     const int rows = need_grad ? 6 : 2;
-    for (long i0 = 0; i0 < p; i0 += RT_TILE) {
+#pragma omp parallel for schedule(static) if (PAR_ON(p * k))
+    for (long it = 0; it < nt; it++) {
+        long i0 = it * RT_TILE;
         long tw = p - i0 < RT_TILE ? p - i0 : RT_TILE;
         for (int r = 0; r < rows; r++) memset(out + r * p + i0, 0, (size_t)tw * sizeof(float));
         for (long s = 0; s < k; s++) {
@@ -399,11 +467,14 @@ int skimo_simd(void) {
 void skimo_critic_in_fwd(const float *y, long ldy, long m, long ne, long u, const float *bias,
                          const float *lnw, const float *lnb, float eps, float *out,
                          float *xhat, float *rstd) {
+    long nb = (m + CR_ROWS - 1) / CR_ROWS;
+#pragma omp parallel for collapse(2) schedule(static) if (PAR_ON(ne * m * u))
     for (long e = 0; e < ne; e++) {
-        const float *be = bias + e * u, *we = lnw + e * u, *bb = lnb + e * u;
-#ifdef __AVX512F__
-        for (long r0 = 0; r0 < m; r0 += CR_ROWS) {
+        for (long rb = 0; rb < nb; rb++) {
+            const float *be = bias + e * u, *we = lnw + e * u, *bb = lnb + e * u;
+            long r0 = rb * CR_ROWS;
             long nr = m - r0 < CR_ROWS ? m - r0 : CR_ROWS;
+#ifdef __AVX512F__
             const float *yr[CR_ROWS];
             /* rows past the end repeat the last one (computed, never stored) */
             for (int i = 0; i < CR_ROWS; i++)
@@ -442,28 +513,28 @@ void skimo_critic_in_fwd(const float *y, long ldy, long m, long ne, long u, cons
                 }
                 if (rstd) rstd[e * m + r0 + i] = rs[i];
             }
-        }
 #else
-        for (long r = 0; r < m; r++) {
-            const float *yr = y + r * ldy + e * u;
-            float *orow = out + (e * m + r) * u;
-            float *xr = xhat ? xhat + (e * m + r) * u : 0;
-            float s = 0.0f, q = 0.0f;
-            for (long j = 0; j < u; j++) s += yr[j] + be[j];
-            float mean = s / (float)u;
-            for (long j = 0; j < u; j++) {
-                float c = yr[j] + be[j] - mean;
-                q += c * c;
+            for (long r = r0; r < r0 + nr; r++) {
+                const float *yr = y + r * ldy + e * u;
+                float *orow = out + (e * m + r) * u;
+                float *xr = xhat ? xhat + (e * m + r) * u : 0;
+                float s = 0.0f, q = 0.0f;
+                for (long j = 0; j < u; j++) s += yr[j] + be[j];
+                float mean = s / (float)u;
+                for (long j = 0; j < u; j++) {
+                    float c = yr[j] + be[j] - mean;
+                    q += c * c;
+                }
+                float rs = 1.0f / __builtin_sqrtf(q / (float)u + eps);
+                for (long j = 0; j < u; j++) {
+                    float xh = (yr[j] + be[j] - mean) * rs;
+                    if (xr) xr[j] = xh;
+                    orow[j] = tanh_f(xh * we[j] + bb[j]);
+                }
+                if (rstd) rstd[e * m + r] = rs;
             }
-            float rs = 1.0f / __builtin_sqrtf(q / (float)u + eps);
-            for (long j = 0; j < u; j++) {
-                float xh = (yr[j] + be[j] - mean) * rs;
-                if (xr) xr[j] = xh;
-                orow[j] = tanh_f(xh * we[j] + bb[j]);
-            }
-            if (rstd) rstd[e * m + r] = rs;
-        }
 #endif
+        }
     }
 }
 
@@ -480,89 +551,113 @@ static inline __m512 through_tanh_512(const float *g, const float *t) {
 }
 #endif
 
+/* The row blocks whose parameter-gradient sums are added in block order (a multiple of
+ * CR_ROWS), and the scratch skimo_critic_in_bwd needs for them, in floats. */
+#define CB_ROWS 64
+long skimo_critic_in_bwd_scratch(long m, long ne, long u) {
+    return (m + CB_ROWS - 1) / CB_ROWS * 3 * ne * u;
+}
+
 void skimo_critic_in_bwd(const float *g, const float *t, const float *xhat, const float *rstd,
                          long m, long ne, long u, const float *lnw, float *gy, long ldg,
-                         float *dbias, float *dlnw, float *dlnb) {
-    memset(dbias, 0, (size_t)(ne * u) * sizeof(float));
-    memset(dlnw, 0, (size_t)(ne * u) * sizeof(float));
-    memset(dlnb, 0, (size_t)(ne * u) * sizeof(float));
+                         float *dbias, float *dlnw, float *dlnb, float *work) {
+    long nb = (m + CB_ROWS - 1) / CB_ROWS, nu = ne * u;
+#pragma omp parallel for collapse(2) schedule(static) if (PAR_ON(ne * m * u))
     for (long e = 0; e < ne; e++) {
-        const float *we = lnw + e * u;
-        float *db = dbias + e * u, *dw = dlnw + e * u, *dl = dlnb + e * u;
+        for (long blk = 0; blk < nb; blk++) {
+            const float *we = lnw + e * u;
+            /* this block's partial sums: work[blk] = (dbias, dlnw, dlnb), each [ne, u] */
+            float *db = work + blk * 3 * nu + e * u, *dw = db + nu, *dl = dw + nu;
+            memset(db, 0, (size_t)u * sizeof(float));
+            memset(dw, 0, (size_t)u * sizeof(float));
+            memset(dl, 0, (size_t)u * sizeof(float));
+            long r_end = min_l(m, (blk + 1) * CB_ROWS);
 #ifdef __AVX512F__
-        for (long r0 = 0; r0 < m; r0 += CR_ROWS) {
-            long nr = m - r0 < CR_ROWS ? m - r0 : CR_ROWS;
-            __m512 s1[CR_ROWS], s2[CR_ROWS];
-            float m1[CR_ROWS], m2[CR_ROWS];
-            for (int i = 0; i < CR_ROWS; i++) s1[i] = s2[i] = _mm512_setzero_ps();
-            for (long j = 0; j < u; j += 16) {
-                __m512 wj = V16(we + j), dwj = V16(dw + j), dlj = V16(dl + j);
-                for (int i = 0; i < CR_ROWS; i++) {
-                    if (i >= nr) break;
-                    long o = (e * m + r0 + i) * u + j;
-                    __m512 xv = V16(xhat + o), a = through_tanh_512(g + o, t + o);
-                    dwj = _mm512_fmadd_ps(a, xv, dwj);
-                    dlj = _mm512_add_ps(a, dlj);
-                    __m512 gx = _mm512_mul_ps(a, wj);
-                    s1[i] = _mm512_add_ps(s1[i], gx);
-                    s2[i] = _mm512_fmadd_ps(gx, xv, s2[i]);
+            for (long r0 = blk * CB_ROWS; r0 < r_end; r0 += CR_ROWS) {
+                long nr = min_l(CR_ROWS, r_end - r0);
+                __m512 s1[CR_ROWS], s2[CR_ROWS];
+                float m1[CR_ROWS], m2[CR_ROWS];
+                for (int i = 0; i < CR_ROWS; i++) s1[i] = s2[i] = _mm512_setzero_ps();
+                for (long j = 0; j < u; j += 16) {
+                    __m512 wj = V16(we + j), dwj = V16(dw + j), dlj = V16(dl + j);
+                    for (int i = 0; i < CR_ROWS; i++) {
+                        if (i >= nr) break;
+                        long o = (e * m + r0 + i) * u + j;
+                        __m512 xv = V16(xhat + o), a = through_tanh_512(g + o, t + o);
+                        dwj = _mm512_fmadd_ps(a, xv, dwj);
+                        dlj = _mm512_add_ps(a, dlj);
+                        __m512 gx = _mm512_mul_ps(a, wj);
+                        s1[i] = _mm512_add_ps(s1[i], gx);
+                        s2[i] = _mm512_fmadd_ps(gx, xv, s2[i]);
+                    }
+                    _mm512_storeu_ps(dw + j, dwj);
+                    _mm512_storeu_ps(dl + j, dlj);
                 }
-                _mm512_storeu_ps(dw + j, dwj);
-                _mm512_storeu_ps(dl + j, dlj);
-            }
-            for (int i = 0; i < nr; i++) {
-                m1[i] = _mm512_reduce_add_ps(s1[i]) / (float)u;
-                m2[i] = _mm512_reduce_add_ps(s2[i]) / (float)u;
-            }
-            for (long j = 0; j < u; j += 16) {
-                __m512 wj = V16(we + j), dbj = V16(db + j);
-                for (int i = 0; i < CR_ROWS; i++) {
-                    if (i >= nr) break;
-                    long o = (e * m + r0 + i) * u + j;
-                    __m512 xv = V16(xhat + o), a = through_tanh_512(g + o, t + o);
-                    __m512 gx = _mm512_mul_ps(a, wj);
-                    __m512 cgx = _mm512_sub_ps(_mm512_sub_ps(gx, _mm512_set1_ps(m1[i])),
-                                               _mm512_mul_ps(xv, _mm512_set1_ps(m2[i])));
-                    __m512 gv = _mm512_mul_ps(_mm512_set1_ps(rstd[e * m + r0 + i]), cgx);
-                    _mm512_storeu_ps(gy + (r0 + i) * ldg + e * u + j, gv);
-                    dbj = _mm512_add_ps(gv, dbj);
+                for (int i = 0; i < nr; i++) {
+                    m1[i] = _mm512_reduce_add_ps(s1[i]) / (float)u;
+                    m2[i] = _mm512_reduce_add_ps(s2[i]) / (float)u;
                 }
-                _mm512_storeu_ps(db + j, dbj);
+                for (long j = 0; j < u; j += 16) {
+                    __m512 wj = V16(we + j), dbj = V16(db + j);
+                    for (int i = 0; i < CR_ROWS; i++) {
+                        if (i >= nr) break;
+                        long o = (e * m + r0 + i) * u + j;
+                        __m512 xv = V16(xhat + o), a = through_tanh_512(g + o, t + o);
+                        __m512 gx = _mm512_mul_ps(a, wj);
+                        __m512 cgx = _mm512_sub_ps(_mm512_sub_ps(gx, _mm512_set1_ps(m1[i])),
+                                                   _mm512_mul_ps(xv, _mm512_set1_ps(m2[i])));
+                        __m512 gv = _mm512_mul_ps(_mm512_set1_ps(rstd[e * m + r0 + i]), cgx);
+                        _mm512_storeu_ps(gy + (r0 + i) * ldg + e * u + j, gv);
+                        dbj = _mm512_add_ps(gv, dbj);
+                    }
+                    _mm512_storeu_ps(db + j, dbj);
+                }
             }
-        }
 #else
-        for (long r = 0; r < m; r++) {
-            long o = (e * m + r) * u;
-            const float *gr = g + o, *tr = t + o, *xr = xhat + o;
-            float *gyr = gy + r * ldg + e * u;
-            float rs = rstd[e * m + r];
-            float s1 = 0.0f, s2 = 0.0f;
-            for (long j = 0; j < u; j++) {
-                float a = gr[j] * (1.0f - tr[j] * tr[j]);
-                dw[j] += a * xr[j];
-                dl[j] += a;
-                float gx = a * we[j];
-                s1 += gx;
-                s2 += gx * xr[j];
+            for (long r = blk * CB_ROWS; r < r_end; r++) {
+                long o = (e * m + r) * u;
+                const float *gr = g + o, *tr = t + o, *xr = xhat + o;
+                float *gyr = gy + r * ldg + e * u;
+                float rs = rstd[e * m + r];
+                float s1 = 0.0f, s2 = 0.0f;
+                for (long j = 0; j < u; j++) {
+                    float a = gr[j] * (1.0f - tr[j] * tr[j]);
+                    dw[j] += a * xr[j];
+                    dl[j] += a;
+                    float gx = a * we[j];
+                    s1 += gx;
+                    s2 += gx * xr[j];
+                }
+                float m1 = s1 / (float)u, m2 = s2 / (float)u;
+                for (long j = 0; j < u; j++) {
+                    float a = gr[j] * (1.0f - tr[j] * tr[j]);
+                    float gv = rs * (a * we[j] - m1 - xr[j] * m2);
+                    gyr[j] = gv;
+                    db[j] += gv;
+                }
             }
-            float m1 = s1 / (float)u, m2 = s2 / (float)u;
-            for (long j = 0; j < u; j++) {
-                float a = gr[j] * (1.0f - tr[j] * tr[j]);
-                float gv = rs * (a * we[j] - m1 - xr[j] * m2);
-                gyr[j] = gv;
-                db[j] += gv;
-            }
-        }
 #endif
+        }
+    }
+    /* the blocks' partial sums, added in block order */
+    for (int k = 0; k < 3; k++) {
+        float *dst = k == 0 ? dbias : (k == 1 ? dlnw : dlnb);
+        memcpy(dst, work + k * nu, (size_t)nu * sizeof(float));
+        for (long blk = 1; blk < nb; blk++) {
+            const float *part = work + (blk * 3 + k) * nu;
+#pragma omp simd
+            for (long i = 0; i < nu; i++) dst[i] += part[i];
+        }
     }
 }
 
 /* y[e, r, :] = ELU(y[e, r, :] + bias[e, :]) in place, e < ne, r < m, n columns (contiguous):
  * an ensemble layer's bias and activation after its bmm, one pass over the warm output. */
 void skimo_bias_elu(float *y, long ne, long m, long n, const float *bias) {
+#pragma omp parallel for collapse(2) schedule(static) if (PAR_ON(ne * m * n))
     for (long e = 0; e < ne; e++) {
-        const float *be = bias + e * n;
         for (long r = 0; r < m; r++) {
+            const float *be = bias + e * n;
             float *row = y + (e * m + r) * n;
 #ifdef __AVX512F__
             for (long j = 0; j < n; j += 16) {
@@ -711,7 +806,9 @@ static inline void box_muller_scalar(uint32_t a, uint32_t c, float *z0, float *z
 
 /* out[0..n) = the normals 0..n-1 of key (k0 = low 32 bits, k1 = high) */
 void skimo_kl_normal(uint32_t k0, uint32_t k1, long n, float *out) {
-    for (long g = 0; g * 64 < n; g++) {
+    long ng = (n + 63) / 64;
+#pragma omp parallel for schedule(static) if (PAR_ON(n))
+    for (long g = 0; g < ng; g++) {
         long left = n - g * 64;
 #ifdef __AVX512F__
         uint64_t b0 = (uint64_t)g * 16;

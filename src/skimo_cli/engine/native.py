@@ -12,7 +12,11 @@ else ``$CC``, else ``cc`` / ``gcc`` / ``clang`` on PATH) for this CPU (``-march=
 ``$XDG_CACHE_HOME/skimo/native/`` (``~/.cache/skimo/native``; written under a temporary name,
 then renamed, so concurrent processes are safe), keyed by the source, compiler, flags and CPU;
 later processes load the cached library (ctypes). The library is checked against PyTorch on a
-fixed vector before use. No compiler, a failed build or check, a non-CPU / non-float32 tensor,
+fixed vector before use. It is built with OpenMP (``-fopenmp``) where the compiler can: when
+the loaded library then shares PyTorch's OpenMP runtime (checked: its thread count follows
+``torch.set_num_threads``), big kernels split their work over torch's own intra-op threads,
+always in the same pieces, so results do not depend on the number of threads; otherwise (no
+OpenMP, another runtime) every kernel runs on the calling thread. No compiler, a failed build or check, a non-CPU / non-float32 tensor,
 or ``SKIMO_NATIVE=0``: the same functions run through PyTorch ops instead (same values to
 float rounding), and :func:`status` says why.
 """
@@ -51,10 +55,12 @@ _BASE_FLAGS = [
     "-fopenmp-simd",
 ]
 _X86_FLAGS = ["-march=native", "-mprefer-vector-width=512"]
+_OPENMP_FLAGS = ["-fopenmp"]  # dropped when the compiler cannot (clang without libomp)
 ATANH_CLAMP32 = 0.99999994  # float32(0.99999997), the clamp of the MC-KL round trip
 
 _lib: ctypes.CDLL | None = None
 _status: str | None = None  # None: not tried yet
+_threaded = False  # the loaded library splits big kernels over torch's OpenMP threads
 
 
 def _compiler() -> str | None:
@@ -134,6 +140,9 @@ def _bind(lib: ctypes.CDLL) -> None:
     )
     lib.skimo_rt_moments.restype = None
     lib.skimo_simd.argtypes, lib.skimo_simd.restype = [], ctypes.c_int
+    lib.skimo_omp_max_threads.argtypes, lib.skimo_omp_max_threads.restype = [], ctypes.c_int
+    lib.skimo_set_parallel.argtypes, lib.skimo_set_parallel.restype = [ctypes.c_int], None
+    lib.skimo_team_size.argtypes, lib.skimo_team_size.restype = [ctypes.c_long], ctypes.c_int
     lib.skimo_critic_in_fwd.argtypes = (
         [ctypes.c_void_p] + [ctypes.c_long] * 4 + [ctypes.c_void_p] * 3 + [ctypes.c_float]
         + [ctypes.c_void_p] * 3
@@ -141,9 +150,11 @@ def _bind(lib: ctypes.CDLL) -> None:
     lib.skimo_critic_in_fwd.restype = None
     lib.skimo_critic_in_bwd.argtypes = (
         [ctypes.c_void_p] * 4 + [ctypes.c_long] * 3 + [ctypes.c_void_p] * 2 + [ctypes.c_long]
-        + [ctypes.c_void_p] * 3
+        + [ctypes.c_void_p] * 4
     )  # fmt: skip
     lib.skimo_critic_in_bwd.restype = None
+    lib.skimo_critic_in_bwd_scratch.argtypes = [ctypes.c_long] * 3
+    lib.skimo_critic_in_bwd_scratch.restype = ctypes.c_long
     lib.skimo_bias_elu.argtypes = [ctypes.c_void_p] + [ctypes.c_long] * 3 + [ctypes.c_void_p]
     lib.skimo_bias_elu.restype = None
     lib.skimo_kl_normal.argtypes = [
@@ -229,32 +240,55 @@ def _ensure(cc: str, flags: list[str]) -> Path:
     raise AssertionError("unreachable")
 
 
+def _shares_torch_threads(lib: ctypes.CDLL) -> bool:
+    """Whether the library's OpenMP runtime is PyTorch's (the dynamic loader reuses torch's
+    already loaded ``libgomp.so.1`` for the library's): its thread count then follows
+    ``torch.set_num_threads``. False without OpenMP, or with a second runtime (whose team would
+    compete with torch's spinning workers for the cores)."""
+    if lib.skimo_omp_max_threads() <= 0:
+        return False
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(before + 1)
+        follows = lib.skimo_omp_max_threads() == before + 1
+    finally:
+        torch.set_num_threads(before)
+    return follows and lib.skimo_omp_max_threads() == before
+
+
 def _load() -> tuple[ctypes.CDLL | None, str]:
+    global _threaded
+    _threaded = False
     if os.environ.get(ENV_SWITCH, "1").strip() == "0":
         return None, f"off ({ENV_SWITCH}=0)"
     cc = _compiler()
     if cc is None:
         return None, "off (no C compiler found: install gcc or clang, or set SKIMO_NATIVE_CC)"
-    # for this CPU first; a compiler that refuses -march=native gets the portable build
-    candidates = [_flags()] + ([_BASE_FLAGS] if _flags() != _BASE_FLAGS else [])
+    # for this CPU with OpenMP first; then without OpenMP (a compiler lacking it), then the
+    # portable flags (a compiler that refuses -march=native), with and without OpenMP
+    arches = [_flags()] + ([_BASE_FLAGS] if _flags() != _BASE_FLAGS else [])
+    candidates = [c for a in arches for c in (a + _OPENMP_FLAGS, a)]
     try:
         for i, flags in enumerate(candidates):
             try:
                 path = _ensure(cc, flags)
+                lib = ctypes.CDLL(str(path))  # an OpenMP runtime that cannot be found: next
                 break
-            except BuildError:
+            except OSError:  # BuildError included
                 if i == len(candidates) - 1:
                     raise
-        lib = ctypes.CDLL(str(path))
         _bind(lib)
     except (OSError, subprocess.SubprocessError, AttributeError) as exc:
         return None, f"off (build or load failed: {exc})"
     problem = _self_check(lib)
     if problem is not None:
         return None, f"off (self-check failed: {problem})"
-    arch = " ".join(flags[len(_BASE_FLAGS) :]) or "portable flags"
+    _threaded = _shares_torch_threads(lib)
+    lib.skimo_set_parallel(int(_threaded))
+    arch = " ".join(f for f in flags[len(_BASE_FLAGS) :] if f not in _OPENMP_FLAGS)
+    threads = "torch's threads" if _threaded else "one thread"
     where = "" if path.parent == cache_dir() else f" in {path.parent}"
-    return lib, f"on ({path.name}{where}, {Path(cc).name}, {arch})"
+    return lib, f"on ({path.name}{where}, {Path(cc).name}, {arch or 'portable flags'}, {threads})"
 
 
 def library() -> ctypes.CDLL | None:
@@ -275,8 +309,14 @@ def status() -> str:
 
 def reset() -> None:
     """Forget the loaded library (tests: re-read the environment on the next call)."""
-    global _lib, _status
-    _lib, _status = None, None
+    global _lib, _status, _threaded
+    _lib, _status, _threaded = None, None, False
+
+
+def threaded() -> bool:
+    """Whether the loaded kernels split big work over torch's threads (see the module doc)."""
+    library()
+    return _threaded
 
 
 # ------------------------------------------------------------------------------------------------
@@ -323,28 +363,29 @@ def _torch_elu_(x: Tensor, scratch: Tensor | None = None) -> None:
 
 def elu_(x: Tensor, scratch: Tensor | None = None) -> Tensor:
     """ELU (alpha = 1) in place; x: any float tensor (the native kernel: float32 on CPU, <= 3
-    dims, last dim contiguous, see _serial; otherwise PyTorch ops, using ``scratch`` of x's
+    dims, last dim contiguous, see _native_size_ok; otherwise PyTorch ops, using ``scratch`` of x's
     shape when given)."""
     lib, lay = library(), _layout(x)
-    if lib is None or lay is None or not _serial(x.numel()):
+    if lib is None or lay is None or not _native_size_ok(x.numel()):
         _torch_elu_(x, scratch)
     else:
         lib.skimo_elu(x.data_ptr(), *lay)
     return x
 
 
-# The native kernels are single-threaded. With several torch threads, PyTorch splits an
-# element-wise op over them, which pays off once each thread gets a large share. Measured on 2
-# threads: Maze pre-training, whose fused chunks are 196-261 k elements, ran 5-15 % slower
-# with native ELU on them, while a Maze plan (64-139 k-element activations) ran 10 % faster
-# (60 against 66 ms per plan). Hence native below 96 k elements per torch thread.
+# A library without shared threads (see the module doc) runs each kernel on one thread. With
+# several torch threads, PyTorch splits an element-wise op over them, which pays off once each
+# thread gets a large share. Measured on 2 threads: Maze pre-training, whose fused chunks are
+# 196-261 k elements, ran 5-15 % slower with one-thread native ELU on them, while a Maze plan
+# (64-139 k-element activations) ran 10 % faster (60 against 66 ms per plan). Hence such a
+# library takes only ops below 96 k elements per torch thread; a threaded one takes all.
 SERIAL_ELEMS_PER_THREAD = 3 << 15
 
 
-def _serial(numel: int) -> bool:
-    """Whether the single-threaded kernel should take an op over ``numel`` elements."""
+def _native_size_ok(numel: int) -> bool:
+    """Whether the native kernel should take an op over ``numel`` elements."""
     threads = torch.get_num_threads()
-    return threads == 1 or numel < SERIAL_ELEMS_PER_THREAD * threads
+    return threads == 1 or _threaded or numel < SERIAL_ELEMS_PER_THREAD * threads
 
 
 def elu_out(x: Tensor, out: Tensor) -> Tensor:
@@ -365,7 +406,7 @@ def try_elu_out(x: Tensor, out: Tensor) -> bool:
     lib = library()
     if lib is None or not (_flat(x) and _flat(out)) or x.shape != out.shape:
         return False
-    if not _serial(x.numel()):
+    if not _native_size_ok(x.numel()):
         return False
     lib.skimo_elu_out(x.data_ptr(), out.data_ptr(), x.numel())
     return True
@@ -376,7 +417,7 @@ def bias_elu_(y: Tensor, bias: Tensor) -> Tensor:
     bmm): one native pass where it applies (as :func:`try_elu_out`), else add_ and
     :func:`elu_`."""
     lib = library()
-    if lib is not None and _flat(y) and _flat(bias) and y.dim() == 3 and _serial(y.numel()):
+    if lib is not None and _flat(y) and _flat(bias) and y.dim() == 3 and _native_size_ok(y.numel()):
         e, m, n = y.shape
         if bias.shape == (e, 1, n):
             lib.skimo_bias_elu(y.data_ptr(), e, m, n, bias.data_ptr())
@@ -390,7 +431,7 @@ def try_elu_grad(g: Tensor, out: Tensor, dst: Tensor) -> bool:
     lib = library()
     if lib is None or not (_flat(g) and _flat(out) and _flat(dst)):
         return False
-    if not g.shape == out.shape == dst.shape or not _serial(g.numel()):
+    if not g.shape == out.shape == dst.shape or not _native_size_ok(g.numel()):
         return False
     lib.skimo_elu_grad(g.data_ptr(), out.data_ptr(), dst.data_ptr(), g.numel())
     return True
@@ -401,7 +442,7 @@ def bind_elu_(x: Tensor, scratch: Tensor | None = None) -> Callable[[], None]:
     kernel choice and layout resolved once: in a hot loop a call is one ctypes call. The
     callable keeps ``x`` (and ``scratch``) alive."""
     lib, lay = library(), _layout(x)
-    if lib is None or lay is None or not _serial(x.numel()):
+    if lib is None or lay is None or not _native_size_ok(x.numel()):
         return partial(_torch_elu_, x, scratch)
     call = partial(lib.skimo_elu, x.data_ptr(), *lay)
     call.keep = x  # type: ignore[attr-defined]  # the pointer's owner stays alive
@@ -416,7 +457,7 @@ def _torch_ln_tanh(y: Tensor, w: Tensor, b: Tensor, eps: float, out: Tensor) -> 
 def try_ln_tanh(y: Tensor, w: Tensor, b: Tensor, eps: float, out: Tensor) -> bool:
     """:func:`ln_tanh_` with the native kernel when it applies; False (nothing written) else."""
     lib, ly, lo = library(), _layout(y), _layout(out)
-    if lib is None or ly is None or lo is None or not _serial(y.numel()):
+    if lib is None or ly is None or lo is None or not _native_size_ok(y.numel()):
         return False
     if (ly[0], ly[2], ly[4]) != (lo[0], lo[2], lo[4]) or w.numel() != ly[0] * ly[2]:
         return False
@@ -455,9 +496,8 @@ def try_round_trip_moments(
     mask*noise, mask*d, mask*noise*d), or only the first two rows without ``need_grad``
     (``distributions._RoundTripMoments``). None (nothing computed) when the kernel does not
     apply: no library, a build without AVX-512 (its plain loops call libm per value and lose
-    to PyTorch's vectorised ops), or other tensors. Single-threaded, and used whatever torch's
-    thread count: on the MC-KL's sizes it beats PyTorch's ops on two threads as well
-    (benchmarks/native.py).
+    to PyTorch's vectorised ops), or other tensors. Used whatever torch's thread count: even
+    on one thread it beats PyTorch's ops on two at the MC-KL's sizes (benchmarks/native.py).
     """
     lib = library()
     if lib is None or not lib.skimo_simd():
@@ -489,8 +529,8 @@ def try_critic_in_fwd(
     tanh(LayerNorm(y[:, e] + bias[e]) * lnw[e] + lnb[e]); xhat [E, M, u] and rstd [E, M] (for
     the backward) are written when given. False (nothing written) when the kernel does not
     apply (no library, tensors other than contiguous float32 CPU ones, u not a multiple of 16).
-    Single-threaded and used whatever torch's thread count: one pass instead of ~10 PyTorch
-    ops, it won on two threads as well (Maze downstream update, 2 threads: 97 vs 103 ms).
+    Used whatever torch's thread count: one pass instead of ~10 PyTorch ops, it won on two
+    threads even before the kernels had threads (Maze downstream update: 97 vs 103 ms).
     """
     lib = library()
     e, m, u = out.shape
@@ -517,9 +557,11 @@ def try_critic_in_bwd(
     if not _critic_in_ok(lib, u, g, t, xhat, rstd, lnw, gy, dbias, dlnw, dlnb):
         return False
     assert lib is not None
+    work = g.new_empty(lib.skimo_critic_in_bwd_scratch(m, e, u))  # per-row-block partial sums
     lib.skimo_critic_in_bwd(
         g.data_ptr(), t.data_ptr(), xhat.data_ptr(), rstd.data_ptr(), m, e, u, lnw.data_ptr(),
         gy.data_ptr(), gy.stride(0), dbias.data_ptr(), dlnw.data_ptr(), dlnb.data_ptr(),
+        work.data_ptr(),
     )  # fmt: skip
     return True
 
