@@ -23,11 +23,11 @@ microseconds per call and nanoseconds per value, with 1 and 2 torch threads:
 Each kernel is called directly, whatever the thread rule of ``native`` would choose; the table
 says which one that rule picks. The JSON records the kernels' status line.
 
-Read the two-thread rows with care: in isolation PyTorch's passes, split over both cores, beat
-the single-threaded kernel on these sizes (and the kernel itself runs slower than on one thread,
-reading the half of its input the other core's reset copy left in that core's cache), yet whole
-Maze plans on two threads are faster with the kernels (60 against 66 ms, benchmarks/plan.py
-style A/B), which is what the rule in engine/native.py was set from.
+Two threads: a library that shares torch's OpenMP runtime (the status line ends "torch's
+threads") splits each kernel over the team from 32 k elements on (``native.PARALLEL_MIN_ELEMS``),
+so the two-thread rows time the kernels on both cores; all of them beat PyTorch's passes split
+over the same cores. A library on one thread (no OpenMP) loses to those split passes for the
+plain ELU kernels in isolation, which is why ``native`` then leaves big tensors to PyTorch.
 """
 
 from __future__ import annotations

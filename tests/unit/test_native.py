@@ -620,7 +620,7 @@ def restore_threads():
     before = torch.get_num_threads()
     yield
     torch.set_num_threads(before)
-    native.library().skimo_set_parallel(int(native.threaded()))
+    native.library().skimo_set_parallel(native.PARALLEL_MIN_ELEMS if native.threaded() else 0)
 
 
 @needs_threads
@@ -628,8 +628,8 @@ def test_big_kernels_run_on_torchs_threads(restore_threads):
     lib = native.library()
     for n in (1, 2, 3):  # the team follows torch.set_num_threads: the same OpenMP runtime
         torch.set_num_threads(n)
-        assert lib.skimo_team_size(1 << 20) == n
-        assert lib.skimo_team_size(64) == 1  # small work stays on the calling thread
+        assert lib.skimo_team_size(native.PARALLEL_MIN_ELEMS) == n
+        assert lib.skimo_team_size(native.PARALLEL_MIN_ELEMS - 1) == 1  # small work: one thread
     lib.skimo_set_parallel(0)
     assert lib.skimo_team_size(1 << 20) == 1
     assert "torch's threads" in native.status()
@@ -639,7 +639,7 @@ def _on_every_team(run):
     """run() with the kernels' threads off, then on 1, 2 and 3 torch threads: the outputs."""
     lib = native.library()
     outs = []
-    for parallel, n in ((0, 2), (1, 1), (1, 2), (1, 3)):
+    for parallel, n in ((0, 2), (1, 1), (1, 2), (1, 3)):  # parallel: every size gets a team
         lib.skimo_set_parallel(parallel)
         torch.set_num_threads(n)
         outs.append(run())

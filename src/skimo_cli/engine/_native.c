@@ -25,17 +25,16 @@
 /* Threads. Built with -fopenmp, the kernels split their work over an OpenMP team. native.py
  * switches that on (skimo_set_parallel) only when this library shares PyTorch's OpenMP
  * runtime -- the team is then torch's own intra-op pool, whose workers are already awake, and
- * its size follows torch.set_num_threads -- and only for work of at least PAR_MIN elements.
+ * its size follows torch.set_num_threads -- and only for work of at least the given size.
  * The work is always cut into the same pieces, whatever the team: fixed chunks of PAR_CHUNK
  * floats (a multiple of every vector width), rows, tiles, and for the one reduction over rows
  * (the critic block's parameter gradients) fixed row blocks whose partial sums are added in
  * block order, so every result is the same for any number of threads. */
-static int skimo_par = 0;
-#define PAR_MIN 16384L
+static long par_min = 0; /* the least work (elements) that gets a team; 0: none does */
 #define PAR_CHUNK 4096L
-#define PAR_ON(work) (skimo_par && (long)(work) >= PAR_MIN)
+#define PAR_ON(work) (par_min > 0 && (long)(work) >= par_min)
 
-void skimo_set_parallel(int on) { skimo_par = on; }
+void skimo_set_parallel(long min_work) { par_min = min_work; }
 
 /* omp_get_max_threads() of the calling thread, or 0 when built without OpenMP */
 int skimo_omp_max_threads(void) {

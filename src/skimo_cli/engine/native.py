@@ -61,6 +61,12 @@ ATANH_CLAMP32 = 0.99999994  # float32(0.99999997), the clamp of the MC-KL round 
 _lib: ctypes.CDLL | None = None
 _status: str | None = None  # None: not tried yet
 _threaded = False  # the loaded library splits big kernels over torch's OpenMP threads
+# The least work (elements) a threaded kernel splits over the team. An ELU of a [128, 128]
+# matmul output (16 k) ran 2-4 us slower per call split over two threads inside the RL update
+# (half of the freshly written output had to move to the other core's cache), the next sizes
+# there (160 k and up) twice as fast; in whole updates thresholds from 16 k to 100 k measured
+# the same within noise, so this one keeps the 16 k ops on the calling thread.
+PARALLEL_MIN_ELEMS = 32768
 
 
 def _compiler() -> str | None:
@@ -141,7 +147,7 @@ def _bind(lib: ctypes.CDLL) -> None:
     lib.skimo_rt_moments.restype = None
     lib.skimo_simd.argtypes, lib.skimo_simd.restype = [], ctypes.c_int
     lib.skimo_omp_max_threads.argtypes, lib.skimo_omp_max_threads.restype = [], ctypes.c_int
-    lib.skimo_set_parallel.argtypes, lib.skimo_set_parallel.restype = [ctypes.c_int], None
+    lib.skimo_set_parallel.argtypes, lib.skimo_set_parallel.restype = [ctypes.c_long], None
     lib.skimo_team_size.argtypes, lib.skimo_team_size.restype = [ctypes.c_long], ctypes.c_int
     lib.skimo_critic_in_fwd.argtypes = (
         [ctypes.c_void_p] + [ctypes.c_long] * 4 + [ctypes.c_void_p] * 3 + [ctypes.c_float]
@@ -284,7 +290,7 @@ def _load() -> tuple[ctypes.CDLL | None, str]:
     if problem is not None:
         return None, f"off (self-check failed: {problem})"
     _threaded = _shares_torch_threads(lib)
-    lib.skimo_set_parallel(int(_threaded))
+    lib.skimo_set_parallel(PARALLEL_MIN_ELEMS if _threaded else 0)
     arch = " ".join(f for f in flags[len(_BASE_FLAGS) :] if f not in _OPENMP_FLAGS)
     threads = "torch's threads" if _threaded else "one thread"
     where = "" if path.parent == cache_dir() else f" in {path.parent}"
