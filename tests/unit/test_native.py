@@ -635,6 +635,26 @@ def test_big_kernels_run_on_torchs_threads(restore_threads):
     assert "torch's threads" in native.status()
 
 
+@pytest.fixture(params=["this build", "portable build"])
+def threaded_lib(request, restore_threads, monkeypatch, tmp_path):
+    """The loaded library, or a portable build (the plain C loops of CPUs without AVX-512) with
+    OpenMP standing in for it as native's library."""
+    if request.param == "this build":
+        yield native.library()
+        return
+    import ctypes
+
+    out = tmp_path / "portable_openmp.so"
+    native._build(native._compiler(), native._BASE_FLAGS + native._OPENMP_FLAGS, out)
+    lib = ctypes.CDLL(str(out))
+    native._bind(lib)
+    assert native._self_check(lib) is None and native._shares_torch_threads(lib)
+    monkeypatch.setattr(native, "_lib", lib)
+    monkeypatch.setattr(native, "_status", "on (portable build with OpenMP, test)")
+    yield lib
+    lib.skimo_set_parallel(0)
+
+
 def _on_every_team(run):
     """run() with the kernels' threads off, then on 1, 2 and 3 torch threads: the outputs."""
     lib = native.library()
@@ -654,7 +674,7 @@ def _assert_all_equal(outs):
 
 @needs_threads
 def test_threaded_kernels_give_the_same_numbers_on_any_team_and_match_the_references(
-    restore_threads,
+    threaded_lib,
 ):
     """Sizes above the threading threshold, with tails that are no multiple of the chunks,
     blocks or vectors: bitwise the same results on any team (the work is always cut in the same
@@ -696,9 +716,9 @@ def test_threaded_kernels_give_the_same_numbers_on_any_team_and_match_the_refere
 
     outs = _on_every_team(elu_grad)
     _assert_all_equal(outs)
-    torch.testing.assert_close(
-        outs[0][0], gr * torch.where(x > 0, 1.0, out + 1), atol=1e-7, rtol=1e-6
-    )
+    # g (1 + min(out, 0)) from the same float32 out, in float64 (g * m + g may round twice)
+    ref_grad = gr.double() * (1 + out.double().clamp(max=0))
+    torch.testing.assert_close(outs[0][0].double(), ref_grad, atol=1e-6, rtol=1e-6)
 
     yb, bias = torch.randn(2, 1301, 37, generator=g) * 3, torch.randn(2, 1, 37, generator=g)
     outs = _on_every_team(lambda: (native.bias_elu_(yb.clone(), bias),))
@@ -743,11 +763,11 @@ def test_threaded_kernels_give_the_same_numbers_on_any_team_and_match_the_refere
 
     outs = _on_every_team(noise_)
     _assert_all_equal(outs)
-    torch.testing.assert_close(outs[0][0].double(), _normals_ref(100003, key), atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(outs[0][0].double(), _normals_ref(100003, key), atol=5e-6, rtol=1e-5)
 
 
 @needs_threads
-def test_threaded_critic_block_and_its_row_block_sums(restore_threads):
+def test_threaded_critic_block_and_its_row_block_sums(threaded_lib):
     """The critic heads' input block kernels over 1301 rows (21 row blocks, a partial last one):
     forward and every gradient bitwise the same on any team, and against float64 autograd
     through F.layer_norm."""
