@@ -788,10 +788,8 @@ def test_threaded_critic_block_and_its_row_block_sums(threaded_lib):
     outs = _on_every_team(run)
     _assert_all_equal(outs)
     y64, b64, w64, l64 = (t.double().requires_grad_(True) for t in (y, bias, lnw, lnb))
-    ref = torch.stack([
-        torch.tanh(F.layer_norm(y64[:, i * u:(i + 1) * u] + b64[i], (u,), eps=eps) * w64[i] + l64[i])
-        for i in range(e)
-    ])  # fmt: skip
+    heads = [F.layer_norm(y64[:, i * u : (i + 1) * u] + b64[i], (u,), eps=eps) for i in range(e)]
+    ref = torch.stack([torch.tanh(h * w64[i] + l64[i]) for i, h in enumerate(heads)])
     ref_grads = torch.autograd.grad((ref * up.double()).sum(), [y64, b64, w64, l64])
     torch.testing.assert_close(outs[0][0].double(), ref, atol=2e-6, rtol=1e-5)
     for got_g, ref_g in zip(outs[0][1:], ref_grads, strict=True):

@@ -16,9 +16,9 @@ fixed vector before use. It is built with OpenMP (``-fopenmp``) where the compil
 the loaded library then shares PyTorch's OpenMP runtime (checked: its thread count follows
 ``torch.set_num_threads``), big kernels split their work over torch's own intra-op threads,
 always in the same pieces, so results do not depend on the number of threads; otherwise (no
-OpenMP, another runtime) every kernel runs on the calling thread. No compiler, a failed build or check, a non-CPU / non-float32 tensor,
-or ``SKIMO_NATIVE=0``: the same functions run through PyTorch ops instead (same values to
-float rounding), and :func:`status` says why.
+OpenMP, another runtime) every kernel runs on the calling thread. No compiler, a failed build
+or check, a non-CPU / non-float32 tensor, or ``SKIMO_NATIVE=0``: the same functions run
+through PyTorch ops instead (same values to float rounding), and :func:`status` says why.
 """
 
 from __future__ import annotations
@@ -369,8 +369,8 @@ def _torch_elu_(x: Tensor, scratch: Tensor | None = None) -> None:
 
 def elu_(x: Tensor, scratch: Tensor | None = None) -> Tensor:
     """ELU (alpha = 1) in place; x: any float tensor (the native kernel: float32 on CPU, <= 3
-    dims, last dim contiguous, see _native_size_ok; otherwise PyTorch ops, using ``scratch`` of x's
-    shape when given)."""
+    dims, last dim contiguous, see _native_size_ok; otherwise PyTorch ops, using ``scratch`` of
+    x's shape when given)."""
     lib, lay = library(), _layout(x)
     if lib is None or lay is None or not _native_size_ok(x.numel()):
         _torch_elu_(x, scratch)
