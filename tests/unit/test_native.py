@@ -303,16 +303,21 @@ def test_unwritable_cache_folder_builds_in_a_temporary_one(fresh_native, monkeyp
     assert torch.allclose(native.elu_(x.clone()), F.elu(x), rtol=3e-7, atol=1e-7)
 
 
+def _compiler_refusing(folder: Path, name: str, flag: str) -> Path:
+    """A wrapper of the real compiler that fails on ``flag`` (as a compiler lacking it would)."""
+    script = folder / name
+    script.write_text(
+        f'#!/bin/sh\nfor a in "$@"; do [ "$a" = {flag} ] && '
+        f"{{ echo '{name}: error: unsupported option {flag}' >&2; exit 1; }}; done\n"
+        f'exec "{native._compiler()}" "$@"\n'
+    )
+    script.chmod(script.stat().st_mode | stat.S_IEXEC)
+    return script
+
+
 @needs_native
 def test_compiler_without_march_native_gets_the_portable_build(fresh_native, monkeypatch, tmp_path):
-    real = native._compiler()
-    picky = tmp_path / "pickycc"
-    picky.write_text(
-        '#!/bin/sh\nfor a in "$@"; do [ "$a" = -march=native ] && '
-        "{ echo 'pickycc: error: unknown -march' >&2; exit 1; }; done\n"
-        f'exec "{real}" "$@"\n'
-    )
-    picky.chmod(picky.stat().st_mode | stat.S_IEXEC)
+    picky = _compiler_refusing(tmp_path, "pickycc", "-march=native")
     monkeypatch.setenv(native.ENV_CC, str(picky))
     assert native.library() is not None
     assert ", pickycc, portable flags, " in native.status()
@@ -820,15 +825,7 @@ def test_a_library_without_torchs_runtime_runs_on_one_thread(tmp_path):
 
 @needs_native
 def test_compiler_without_openmp_gets_a_one_thread_build(fresh_native, monkeypatch, tmp_path):
-    real = native._compiler()
-    plain = tmp_path / "noompcc"
-    plain.write_text(
-        '#!/bin/sh\nfor a in "$@"; do [ "$a" = -fopenmp ] && '
-        "{ echo 'noompcc: error: unsupported option -fopenmp' >&2; exit 1; }; done\n"
-        f'exec "{real}" "$@"\n'
-    )
-    plain.chmod(plain.stat().st_mode | stat.S_IEXEC)
-    monkeypatch.setenv(native.ENV_CC, str(plain))
+    monkeypatch.setenv(native.ENV_CC, str(_compiler_refusing(tmp_path, "noompcc", "-fopenmp")))
     assert native.library() is not None and not native.threaded()
     assert native.status().endswith("noompcc, -march=native -mprefer-vector-width=512, one thread)")
     x = torch.randn(1 << 18)
