@@ -831,3 +831,14 @@ def test_compiler_without_openmp_gets_a_one_thread_build(fresh_native, monkeypat
     x = torch.randn(1 << 18)
     assert torch.allclose(native.elu_(x.clone()), F.elu(x), rtol=3e-7, atol=1e-7)
     assert len(list(fresh_native.glob("skimo_native-*.so"))) == 1
+
+
+@needs_native
+def test_critic_block_backward_with_no_rows_gives_zero_gradients():
+    e, u = 2, 32
+    empty = torch.empty(e, 0, u)
+    grads = [torch.full((e, u), 7.0) for _ in range(3)]  # overwritten, not accumulated
+    assert native.try_critic_in_bwd(
+        empty, empty, empty, torch.empty(e, 0), torch.ones(e, u), torch.empty(0, e * u), *grads
+    )
+    assert all(torch.equal(gr, torch.zeros(e, u)) for gr in grads)

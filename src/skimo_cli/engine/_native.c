@@ -540,7 +540,8 @@ void skimo_critic_in_fwd(const float *y, long ldy, long m, long ne, long u, cons
 /* Its backward: g, t (the output), xhat [ne, m, u], rstd [ne, m] ->
  *   a = g (1 - t^2), gx = a lnw, gv = rstd (gx - mean_u gx - xhat mean_u(gx xhat))
  * into gy[r, e*u : (e+1)*u] (row stride ldg), and the parameter gradients summed over rows:
- * dbias[e] = sum_r gv, dlnw[e] = sum_r a xhat, dlnb[e] = sum_r a (all [ne, u], overwritten). */
+ * dbias[e] = sum_r gv, dlnw[e] = sum_r a xhat, dlnb[e] = sum_r a (all [ne, u], overwritten),
+ * summed per block of CB_ROWS rows into work (skimo_critic_in_bwd_scratch floats) first. */
 #ifdef __AVX512F__
 /* g (1 - t^2): the gradient through tanh from its output t (recomputed in the second pass
  * instead of stored) */
@@ -561,6 +562,12 @@ void skimo_critic_in_bwd(const float *g, const float *t, const float *xhat, cons
                          long m, long ne, long u, const float *lnw, float *gy, long ldg,
                          float *dbias, float *dlnw, float *dlnb, float *work) {
     long nb = (m + CB_ROWS - 1) / CB_ROWS, nu = ne * u;
+    if (nb == 0) { /* no rows: zero gradients (work has no block to read) */
+        memset(dbias, 0, (size_t)nu * sizeof(float));
+        memset(dlnw, 0, (size_t)nu * sizeof(float));
+        memset(dlnb, 0, (size_t)nu * sizeof(float));
+        return;
+    }
 #pragma omp parallel for collapse(2) schedule(static) if (PAR_ON(ne * m * u))
     for (long e = 0; e < ne; e++) {
         for (long blk = 0; blk < nb; blk++) {
