@@ -390,8 +390,10 @@ SERIAL_ELEMS_PER_THREAD = 3 << 15
 
 def _native_size_ok(numel: int) -> bool:
     """Whether the native kernel should take an op over ``numel`` elements."""
+    if _threaded:  # checked first: this runs before every kernel call
+        return True
     threads = torch.get_num_threads()
-    return threads == 1 or _threaded or numel < SERIAL_ELEMS_PER_THREAD * threads
+    return threads == 1 or numel < SERIAL_ELEMS_PER_THREAD * threads
 
 
 def elu_out(x: Tensor, out: Tensor) -> Tensor:
