@@ -9,6 +9,9 @@ env:
   obs_dim: 4
   action_dim: 2
   episode_length: 2000
+  goal: [18.0, 8.0]        # appendix C.3; overlays maze_near (16, 24), maze_mid (18, 18)
+  start: [10.0, 24.0]
+  start_range: 2.0
   tasks: ["reach goal (18, 8) within radius 2.0, starting from (10, 24) + U(-2, 2)^2"]
   reward: "100 on reaching the goal (the episode then terminates), 0 otherwise"
   state_normalization: true

@@ -141,6 +141,43 @@ def test_goal_radius_2(env):
 
 
 @sim
+def test_goal_and_start_from_the_preset():
+    from skimo_cli.envs.factory import make_env
+    from skimo_cli.presets import load_preset
+
+    env = make_env(load_preset("maze", ["maze_near"]))
+    try:
+        base = env.unwrapped
+        np.testing.assert_array_equal(base.goal, (16.0, 24.0))
+        obs, info = env.reset(seed=0)
+        assert info["distance"] == pytest.approx(np.hypot(obs[0] - 16, obs[1] - 24))
+        base.set_state((16.0 - 1.9, 24.0))  # within 2 of the near goal: success there
+        _, reward, terminated, _, info = env.step(np.zeros(2, dtype=np.float32))
+        assert reward == 100.0 and terminated and info["success"] is True
+        base.set_state((18.0 - 1.9, 8.0))  # the paper's goal is no goal here
+        _, reward, terminated, _, _ = env.step(np.zeros(2, dtype=np.float32))
+        assert reward == 0.0 and not terminated
+    finally:
+        env.close()
+    moved = maze.MazeEnv(start=(18.0, 8.0), start_range=0.0)
+    _, info = moved.reset(seed=1)
+    np.testing.assert_array_equal(info["start_pos"], (18.0, 8.0))
+    for kwargs in ({"goal": (0.0, 0.0)}, {"start": (1.0, 0.0)}):
+        with pytest.raises(ValueError, match="wall"):
+            maze.MazeEnv(**kwargs)
+
+
+@needs_maze
+def test_path_steps():
+    assert maze.path_steps((10, 24), (10, 24)) == 0
+    assert maze.path_steps((10, 24), (16, 24)) == 12
+    assert maze.path_steps((10, 24), (18, 18)) == 20
+    assert maze.path_steps((10, 24), (18, 8)) == 34
+    assert maze.path_steps((10, 24), (16, 20)) is None  # the isolated free cell
+    assert maze.path_steps((10, 24), (0, 0)) is None  # a wall
+
+
+@sim
 def test_time_limit_2000_truncates():
     made = gym.make("skimo/Maze-v0")
     assert made.spec.max_episode_steps == 2000

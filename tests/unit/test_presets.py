@@ -109,8 +109,9 @@ def test_paper_defaults_and_official_overlay():
     assert (paper.cem.init_std, off.cem.init_std) == (1.0, 2.0)
     assert (paper.cem.warm_start, off.cem.warm_start) == (False, True)
     assert (paper.cem.action_selection, off.cem.action_selection) == ("gaussian", "elite")
-    assert (paper.cem.std_schedule, off.cem.std_schedule) == ("upper_bound", "lower_bound")
-    assert (paper.rl.reward_value_terms, off.rl.reward_value_terms) == ("paper", "official")
+    # where the appendix leaves the meaning open, the default already is the official reading
+    assert paper.cem.std_schedule == off.cem.std_schedule == "lower_bound"
+    assert paper.rl.reward_value_terms == off.rl.reward_value_terms == "official"
     assert (paper.rl.actor_objective, off.rl.actor_objective) == ("imagined", "h0")
     assert off.cem.std_decay_steps == off.cem.horizon_decay_steps == 1_000_000
     assert off.overlays == ("official",)
@@ -239,3 +240,63 @@ def test_docs_presets_page_is_up_to_date():
     assert page.read_text(encoding="utf-8") == render(), (
         "run `make docs` to regenerate docs/presets.md"
     )
+
+
+# Issue 17: the fields whose default moved to the official code's reading, and what
+# `paper_literal` restores (our earlier readings of places the appendix leaves open).
+PAPER_LITERAL = {
+    ("cem", "std_schedule"): ("lower_bound", "upper_bound"),
+    ("rl", "reward_value_terms"): ("official", "paper"),
+}
+
+
+@pytest.mark.parametrize("name", list(COLUMN))
+def test_paper_literal_restores_each_changed_default(name):
+    default, literal = load_preset(name), load_preset(name, ["paper_literal"])
+    d, lit = preset_to_dict(default), preset_to_dict(literal)
+    for (section, key), (new, old) in PAPER_LITERAL.items():
+        assert (d[section][key], lit[section][key]) == (new, old), f"{section}.{key}"
+    # and nothing else changes
+    for section in ("env", "model", "pretrain", "rl", "cem", "eval"):
+        for key, value in d[section].items():
+            if (section, key) not in PAPER_LITERAL:
+                assert lit[section][key] == value, f"{section}.{key}"
+
+
+def test_maze_goal_overlays_and_validation():
+    from skimo_cli.envs.maze import path_steps
+
+    paper, near, mid = (load_preset("maze", o) for o in ([], ["maze_near"], ["maze_mid"]))
+    assert (paper.env.goal, near.env.goal, mid.env.goal) == ((18, 8), (16, 24), (18, 18))
+    assert paper.env.start == near.env.start == (10, 24) and paper.env.start_range == 2.0
+    steps = [path_steps(p.env.start, p.env.goal) for p in (near, mid, paper)]
+    assert steps == [12, 20, 34]
+    # the same pre-training serves all three: only env.goal/env.tasks differ
+    a, b = preset_to_dict(paper), preset_to_dict(near)
+    assert {k for k in a["env"] if a["env"][k] != b["env"][k]} == {"goal", "tasks"}
+    assert {s: a[s] == b[s] for s in ("model", "pretrain", "rl", "cem")} == dict.fromkeys(
+        ("model", "pretrain", "rl", "cem"), True
+    )
+    with pytest.raises(PresetError) as exc:  # (0, 0) is in the border wall
+        load_preset("maze", [], ["env.goal=[0, 0]"])
+    assert "env.goal" in str(exc.value) and "wall" in str(exc.value)
+    assert len(exc.value.problems) == 1
+    with pytest.raises(PresetError, match="env.start"):
+        load_preset("maze", [], ["env.start=[1, 0]"])
+    with pytest.raises(PresetError, match="cannot be reached"):  # (16, 20) is free but isolated
+        load_preset("maze", [], ["env.goal=[16, 20]"])
+    with pytest.raises(PresetError, match="only the Maze"):
+        load_preset("kitchen", [], ["env.goal=[1, 1]"])
+    with pytest.raises(PresetError, match="applies to preset"):
+        load_preset("kitchen", ["maze_near"])
+
+
+@pytest.mark.parametrize(
+    "expr",
+    ["model.hidden_dim=true", "rl.alpha=false", "cem.max_std=true", "rl.target_divergence=true"],
+)
+def test_booleans_are_not_numbers(expr):
+    with pytest.raises(PresetError) as exc:
+        load_preset("maze", [], [expr])
+    assert exc.value.problems and "boolean" in exc.value.problems[0]
+    assert exc.value.problems[0].startswith(f"maze: {expr.split('=')[0]}:")

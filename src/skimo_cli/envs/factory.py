@@ -67,6 +67,10 @@ def make_env(preset: Any, *, render_mode: str | None = None, render_size: int | 
 
     env_cfg = preset.env
     kwargs: dict[str, Any] = {}
+    if env_cfg.kind == "maze":  # the task's goal and start region (None: the paper's)
+        for key in ("goal", "start", "start_range"):
+            if getattr(env_cfg, key, None) is not None:
+                kwargs[key] = getattr(env_cfg, key)
     if render_mode is not None:
         kwargs["render_mode"] = render_mode
         if render_size is not None:

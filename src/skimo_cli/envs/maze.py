@@ -30,6 +30,7 @@ in both. :class:`MazePhysics` replays ``PointEnv.step`` without gymnasium's wrap
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import functools
 import io
@@ -113,6 +114,29 @@ def in_wall(pos: Vec2, walls: np.ndarray | None = None) -> bool:
     if not (0 <= i < grid.shape[0] and 0 <= j < grid.shape[1]):
         return True
     return bool(grid[i, j])
+
+
+def path_steps(a: Vec2, b: Vec2, walls: np.ndarray | None = None) -> int | None:
+    """Steps of the shortest 4-connected path through free cells from the cell of ``a`` to the
+    cell of ``b`` (None when unreachable): start centre (10, 24) to the paper's goal (18, 8) is
+    34, to ``maze_mid``'s (18, 18) 20, to ``maze_near``'s (16, 24) 12."""
+    grid = _walls() if walls is None else walls
+    src, dst = cell_of(a), cell_of(b)
+    if in_wall(a, grid) or in_wall(b, grid):
+        return None
+    dist = {src: 0}
+    queue = collections.deque([src])
+    while queue:
+        c = queue.popleft()
+        if c == dst:
+            return dist[c]
+        for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            n = (c[0] + di, c[1] + dj)
+            inside = 0 <= n[0] < grid.shape[0] and 0 <= n[1] < grid.shape[1]
+            if inside and not grid[n] and n not in dist:
+                dist[n] = dist[c] + 1
+                queue.append(n)
+    return None
 
 
 def d4rl_to_gr_pos(pos: Vec2) -> np.ndarray:
@@ -250,6 +274,10 @@ _RGBA_GOAL_REGION = np.array([1.0, 0.2, 0.2, 0.3], dtype=np.float32)
 class MazeEnv(gym.Env):
     """SkiMo's Maze (``maze2d-randMaze0S40-ac``): reach (18, 8) from around (10, 24).
 
+    ``goal``, ``start`` and ``start_range`` move the task (the preset's ``env.goal``,
+    ``env.start``, ``env.start_range``; defaults: the paper's); a goal or start centre in a wall
+    cell is a ValueError. Everything below is described for the defaults.
+
     * Observation ``[x, y, vx, vy]`` (float64, D4RL frame, see module docstring); action
       Box(−1, 1, (2,)) force along D4RL x and y (§6.3, §9.5).
     * Reset (§9.3): start = (10, 24) + U(−2, 2)², velocity 0, goal (18, 8). A start whose
@@ -279,14 +307,26 @@ class MazeEnv(gym.Env):
         height: int = 256,
         max_episode_steps: int | None = MAX_EPISODE_STEPS,
         trail_length: int = 400,
+        goal: Vec2 = GOAL_POS,
+        start: Vec2 = START_POS,
+        start_range: float = START_RAND_RANGE,
     ) -> None:
+        goal_arr = np.asarray(goal, dtype=np.float64).reshape(2)
+        start_arr = np.asarray(start, dtype=np.float64).reshape(2)
+        if in_wall(goal_arr):
+            raise ValueError(f"goal {tuple(goal_arr)} has its centre in a wall cell")
+        if in_wall(start_arr):
+            raise ValueError(f"start {tuple(start_arr)} has its centre in a wall cell")
+        if not start_range >= 0:
+            raise ValueError(f"start_range must be >= 0 (got {start_range})")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None")
         self.render_mode = render_mode
         self.width, self.height = int(width), int(height)
         self.max_episode_steps = max_episode_steps
         self.trail_length = max(int(trail_length), 0)
-        self.goal = np.array(GOAL_POS, dtype=np.float64)
+        self.goal = goal_arr
+        self.start, self.start_range = start_arr, float(start_range)
         self.walls = _walls()
         self.physics = MazePhysics()
         self.physics.set_goal_marker(self.goal)
@@ -325,9 +365,7 @@ class MazeEnv(gym.Env):
 
     def _sample_start(self) -> np.ndarray:
         while True:  # resample starts whose centre is in a wall cell (see class docstring)
-            pos = np.asarray(START_POS) + self.np_random.uniform(
-                -START_RAND_RANGE, START_RAND_RANGE, size=2
-            )
+            pos = self.start + self.np_random.uniform(-self.start_range, self.start_range, size=2)
             if not in_wall(pos, self.walls):
                 return pos
 

@@ -55,9 +55,29 @@ def render() -> str:
         "resolved preset is written into every run directory (`config.yaml`) and checkpoint.",
         "",
         "**Paper vs official code.** Where the official code disagrees with Table 2 or Algorithms",
-        "1-3, the field defaults to the paper and its description names the official value; the",
-        "`official` overlay switches all of them (cells marked *official: ...* below show the",
-        "value the overlay gives where it differs).",
+        "1-3, the field's description names both. Defaults: a *value* Table 2 states stays Table",
+        "2's; a *behaviour* the appendix states (an algorithm line) stays the appendix's; where the",
+        "appendix leaves the meaning open, or the equation was never available to us, the default",
+        "follows the official code (it made the paper's numbers). The `official` overlay switches",
+        "every difference to the official code (cells marked *official: ...* below show the value",
+        "it gives where it differs); `paper_literal` restores our earlier readings of the open",
+        "places.",
+        "",
+        "**Defaults changed in issue 17** (each restored by `--preset paper_literal`):",
+        "",
+        "| field | was (`paper_literal`) | now | why |",
+        "|---|---|---|---|",
+        "| `cem.std_schedule` | `upper_bound` | `lower_bound` | Table 2 names 'Maximum std 0.5' and "
+        "'Minimum std 0.01' but not how they bound sigma. Read as a cap, sigma is 0.01 for good "
+        "once the schedule has decayed (Maze: from env step 100k), and CEM returns the elites' "
+        "mean (abs(z) about 0.12 against about 0.6 for the prior's samples). The official code and "
+        "TD-MPC, where the schedule comes from, use it as a floor with 2 as the cap. |",
+        "| `rl.reward_value_terms` | `paper` | `official` | The typeset Eq. 6 was never available "
+        "(algorithm.md §0); the 'paper' form was our reconstruction from Table 2's names. With "
+        "windows clipped at the episode end a terminal success always sits at position N-1, "
+        "where the rho-weighted rollout term alone weights it by rho^9 = 1/512; the official form "
+        "adds unweighted terms on the encoded ground-truth states, so the success is learnt "
+        "about 512x (Q) and 256x (R, whose official weight is halved) more strongly. |",
         "",
     ]
     for section in _SECTIONS:

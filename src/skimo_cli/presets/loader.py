@@ -4,6 +4,8 @@
 * An overlay is a YAML file with ``overlay: true``: a partial preset deep-merged onto the base.
   Its optional ``per_preset: {NAME: {...}}`` section is merged only onto the base named NAME
   (the official code's differences are per environment). Its ``description`` is not merged.
+  Its optional ``applies_to: [NAME, ...]`` limits it to those base presets (``maze_near``: Maze
+  only); stacking it on another base is an error.
 * Names resolve to the shipped presets (``skimo presets list``); anything with a path separator
   or a ``.yaml`` suffix is a file.
 * ``--set a.b=v`` parses ``v`` as YAML (numbers such as ``1e-3`` are floats) and applies last.
@@ -131,6 +133,15 @@ def _apply_set(data: dict[str, Any], parts: list[str], value: Any, expr: str) ->
     node[parts[-1]] = value
 
 
+def apply_sets(data: dict[str, Any], sets: list[str] | tuple[str, ...]) -> dict[str, Any]:
+    """A copy of the preset dict ``data`` with ``--set`` expressions applied (not validated)."""
+    out = copy.deepcopy(data)
+    for expr in sets:
+        parts, value = parse_set(expr)
+        _apply_set(out, parts, value, expr)
+    return out
+
+
 def format_validation_error(err: ValidationError, source: str = "preset") -> list[str]:
     """One line per problem: ``<source>: <dotted.path>: <rule> (got <value>)``."""
     lines = []
@@ -192,6 +203,12 @@ def merged_dict(
         ov_data.pop("overlay", None)
         ov_data.pop("description", None)
         per = ov_data.pop("per_preset", None) or {}
+        only = ov_data.pop("applies_to", None)
+        if only is not None and base_name not in only:
+            raise PresetError(
+                f"overlay '{ov_path.stem}' applies to preset(s) {', '.join(map(str, only))} only, "
+                f"not '{base_name}'; drop it or use one of those base presets"
+            )
         if not isinstance(per, dict):
             raise PresetError(f"{ov_path}: per_preset must map preset names to sections")
         data = _deep_merge(data, ov_data)
@@ -224,7 +241,10 @@ def validate_preset_file(path: str) -> Preset:
         return preset_from_dict(data, source=p.name)
     problems: list[str] = []
     last: Preset | None = None
+    only = data.get("applies_to")
     for entry in available_presets()["presets"]:
+        if only is not None and entry["name"] not in only:
+            continue
         try:
             last = load_preset(entry["name"], [str(p)])
         except PresetError as e:

@@ -5,22 +5,47 @@ afterwards (``frozen=True``); unknown keys are errors (``extra="forbid"``). Ever
 description: it is the documentation (``docs/presets.md`` is generated from it).
 
 Where the official code (clvrai/skimo + youngwoon/robot-learning@skimo) disagrees with Table 2
-or Algorithms 1-3 of the appendix, the difference is a named field whose default is the paper's
-value and whose description names the official value (algorithm.md §8); the overlay
-``presets/official.yaml`` switches all of them to the official behaviour.
+or Algorithms 1-3 of the appendix, the difference is a named field whose description names both
+(algorithm.md §8). Defaults: a value Table 2 states stays Table 2's; a behaviour the appendix
+states (an algorithm line) stays the appendix's; where the appendix leaves the meaning open or
+the equation was never available (how the std schedule bounds sigma, the reward/value terms of
+Eq. 6) the default is the official code's. The overlay ``presets/official.yaml`` switches every
+difference to the official behaviour; ``presets/paper_literal.yaml`` restores our earlier
+readings of the open places.
 """
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 EnvKind = Literal["maze", "kitchen", "misaligned_kitchen", "calvin"]
 
 
+def _numeric(annotation: Any) -> bool:
+    """True for int / float fields (also ``int | None``...), whose values must not be booleans."""
+    if annotation in (int, float):
+        return True
+    args = get_args(annotation)
+    return bool(args) and bool not in args and all(a in (int, float, type(None)) for a in args)
+
+
 class _Frozen(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_numbers(cls, value: Any, info: ValidationInfo) -> Any:
+        # pydantic's lax mode reads `hidden_dim: true` as 1: a boolean is never a number here.
+        name = info.field_name
+        if (
+            isinstance(value, bool)
+            and name is not None
+            and _numeric(cls.model_fields[name].annotation)
+        ):
+            raise ValueError(f"expected a number, not the boolean {value}")
+        return value
 
 
 class EnvConfig(_Frozen):
@@ -51,6 +76,25 @@ class EnvConfig(_Frozen):
         description="Table 2 'State normalization': Maze normalises position/40 - 0.5 and "
         "velocity/10 before every encoder and as the reconstruction target (algorithm.md §6.4)."
     )
+    goal: tuple[float, float] | None = Field(
+        default=None,
+        description="Maze only: the goal (x, y) in the original D4RL frame; the task is to come "
+        "within 2.0 of it (appendix C.3: (18, 8), 34 cells from the start centre by the "
+        "shortest 4-connected path). Must lie in a free cell. Overlays: `maze_near` (16, 24), "
+        "12 cells; `maze_mid` (18, 18), 20 cells. One pre-training serves every goal. Null "
+        "(other environments) = no goal position.",
+    )
+    start: tuple[float, float] | None = Field(
+        default=None,
+        description="Maze only: centre (x, y) of the start region (appendix C.3: (10, 24)); "
+        "must lie in a free cell.",
+    )
+    start_range: float | None = Field(
+        default=None,
+        ge=0,
+        description="Maze only: starts are drawn uniformly from start + U(-r, r)^2 (appendix "
+        "C.3: r = 2), resampled while the ball centre is in a wall.",
+    )
     reward_scale: float = Field(
         default=1.0,
         gt=0,
@@ -58,6 +102,39 @@ class EnvConfig(_Frozen):
         "(algorithm.md §5). 1 for every preset: our CALVIN adapter already gives 1 per subtask "
         "(the official env gives 100 and scales by 0.01).",
     )
+
+    @field_validator("goal", "start")
+    @classmethod
+    def _free_cell(cls, pos: tuple[float, float] | None, info: ValidationInfo) -> Any:
+        if pos is not None and info.data.get("kind") == "maze":
+            from skimo_cli.envs.maze import in_wall
+
+            if in_wall(pos):
+                raise ValueError(
+                    f"{list(pos)} lies in a wall cell of the maze (or outside it); pick a free "
+                    "cell (docs/maze.md shows the layout)"
+                )
+        return pos
+
+    @model_validator(mode="after")
+    def _check(self) -> EnvConfig:
+        maze_fields = ("goal", "start", "start_range")
+        if self.kind != "maze":
+            for key in maze_fields:
+                if getattr(self, key) is not None:
+                    raise ValueError(
+                        f"env.{key}: only the Maze has a goal and start region "
+                        f"(this is {self.kind}); remove it"
+                    )
+        elif self.goal is not None and self.start is not None:
+            from skimo_cli.envs.maze import path_steps
+
+            if path_steps(self.start, self.goal) is None:
+                raise ValueError(
+                    f"env.goal: {list(self.goal)} cannot be reached from env.start "
+                    f"{list(self.start)} through free cells; pick another goal"
+                )
+        return self
 
 
 class ModelConfig(_Frozen):
@@ -304,10 +381,15 @@ class RLConfig(_Frozen):
         default=0.1, ge=0, description="Table 2 'Value loss coefficient (lambda_Q)'."
     )
     reward_value_terms: Literal["paper", "official"] = Field(
-        default="paper",
-        description="Eq. 6 reward/value terms. 'paper': rho-weighted rollout terms with lambda_R, "
-        "lambda_Q. 'official': also an unweighted term on each encoded ground-truth state, and "
-        "the reward weight multiplied by a hard-coded 0.5 (effective 0.25) (algorithm.md §3.2, §8 #7-8).",
+        default="official",
+        description="Eq. 6 reward/value terms. The typeset Eq. 6 was never available to us "
+        "(algorithm.md §0), so the default follows the official code: 'official' adds an "
+        "unweighted term on each encoded ground-truth state to the rho-weighted rollout terms "
+        "and multiplies the reward weight by a hard-coded 0.5 (effective 0.25) (algorithm.md "
+        "§3.2, §8 #7-8). 'paper' (overlay `paper_literal`): our reconstruction from Table 2's "
+        "names, the rho-weighted rollout terms only with lambda_R, lambda_Q; with windows "
+        "clipped at the episode end a terminal success then sits at position N-1 and is "
+        "weighted rho^(N-1) only.",
     )
     actor_objective: Literal["imagined", "h0"] = Field(
         default="imagined",
@@ -419,10 +501,14 @@ class CEMConfig(_Frozen):
         "steps (Maze 100,000, Kitchen/CALVIN 25,000). Official Maze: 1,000,000.",
     )
     std_schedule: Literal["upper_bound", "lower_bound"] = Field(
-        default="upper_bound",
-        description="How the std schedule (max_std -> min_std over std_decay_steps) bounds sigma. "
-        "'upper_bound' (paper: 'Maximum std' caps sigma, sigma >= min_std). 'lower_bound' "
-        "(official code): sigma in [schedule, std_clamp_max] (algorithm.md §8 #11).",
+        default="lower_bound",
+        description="How the std schedule (max_std -> min_std over std_decay_steps) bounds "
+        "sigma. The appendix names the values ('Maximum std', 'Minimum std') but not how they "
+        "bound sigma, so the default follows the official code (and TD-MPC, where the "
+        "schedule comes from): 'lower_bound', sigma in [schedule, std_clamp_max] (algorithm.md "
+        "§8 #11). 'upper_bound' (overlay `paper_literal`, our earlier reading of 'Maximum "
+        "std'): sigma in [min_std, schedule], which is min_std (0.01) for good once the "
+        "schedule has decayed, so CEM stops exploring.",
     )
     std_clamp_max: float = Field(
         default=2.0,

@@ -385,7 +385,15 @@ def curves_png(
     _save(fig, path, top=0.93 if title else 1.0)
 
 
-def _replay_positions(run: Path) -> tuple[list[Any], int, int] | None:
+def _task_positions(preset: dict[str, Any]) -> tuple[Any, Any]:
+    """(goal, start centre) of a run's Maze preset dict (older runs: the paper's)."""
+    from skimo_cli.envs.maze import GOAL_POS, START_POS
+
+    env = preset.get("env", {})
+    return tuple(env.get("goal") or GOAL_POS), tuple(env.get("start") or START_POS)
+
+
+def _replay_positions(run: Path) -> tuple[list[Any], int, int, Any, Any] | None:
     """Per-episode [T+1, 2] positions in the latest checkpoint's replay buffer (None: none)."""
     from skimo_cli.engine.checkpoint import load_checkpoint
 
@@ -402,23 +410,38 @@ def _replay_positions(run: Path) -> tuple[list[Any], int, int] | None:
     for k in lengths:
         out.append(pos[o : o + k + 1])
         o += k + 1
-    return out, int(ckpt.get("step", 0)), int(ckpt["preset"]["model"]["skill_horizon"])
+    big_h = int(ckpt["preset"]["model"]["skill_horizon"])
+    return (out, int(ckpt.get("step", 0)), big_h, *_task_positions(ckpt["preset"]))
 
 
 def coverage_png(path: Path, groups: list[GroupData]) -> bool:
     """Appendix B.1: visited states, early light -> recent dark, over the walls (Maze only)."""
-    import numpy as np
-
-    from skimo_cli.data.maze_coverage import maze_walls
-    from skimo_cli.envs.maze import GOAL_POS, START_POS, SUCCESS_RADIUS
-
     panels = []
     for g in groups:
         got = _replay_positions(g.runs[0].path)
         if got is not None:
-            panels.append((g.label, g.runs[0].seed, *got))
+            episodes, step, big_h, goal, start = got
+            title = f"{g.label}\nseed {g.runs[0].seed}: {len(episodes)} episodes, {step:,} steps (a state every {big_h})"  # fmt: skip
+            panels.append((title, episodes, goal, start))
     if not panels:
         return False
+    maze_coverage_png(
+        path,
+        panels,
+        "replay buffer: early episodes light, recent dark (goal: red circle, start: green)",
+    )
+    return True
+
+
+def maze_coverage_png(
+    path: Path, panels: list[tuple[str, list[Any], Any, Any]], title: str
+) -> None:
+    """Panels of (title, per-episode [T, 2] positions, goal, start) over the maze walls."""
+    import numpy as np
+
+    from skimo_cli.data.maze_coverage import maze_walls
+    from skimo_cli.envs.maze import SUCCESS_RADIUS
+
     plt = _plt()
     walls = maze_walls()
     h, w = walls.shape
@@ -428,7 +451,7 @@ def coverage_png(path: Path, groups: list[GroupData]) -> bool:
     cmap = plt.cm.Blues
     for ax in axes.flat[len(panels) :]:
         ax.axis("off")
-    for ax, (label, seed, episodes, step, big_h) in zip(axes.flat, panels, strict=False):
+    for ax, (panel_title, episodes, goal, start) in zip(axes.flat, panels, strict=False):
         # wall cell (i, j) spans qpos [i - 0.7, i + 0.3] x [j - 0.7, j + 0.3]; horizontal = y
         ax.imshow(
             walls, cmap="Greys", origin="upper", extent=(-0.7, w - 0.7, h - 0.7, -0.7), alpha=0.7
@@ -438,24 +461,17 @@ def coverage_png(path: Path, groups: list[GroupData]) -> bool:
         shade = np.concatenate([np.full(len(e), (i + 1) / n) for i, e in enumerate(episodes)])
         ax.scatter(pts[:, 1], pts[:, 0], c=cmap(0.15 + 0.85 * shade), s=1.5, linewidths=0)
         ax.add_patch(
-            plt.Circle((GOAL_POS[1], GOAL_POS[0]), SUCCESS_RADIUS, color="red", fill=False, lw=1.5)
+            plt.Circle((goal[1], goal[0]), SUCCESS_RADIUS, color="red", fill=False, lw=1.5)
         )
-        ax.plot(START_POS[1], START_POS[0], "g^", ms=6)
+        ax.plot(start[1], start[0], "g^", ms=6)
         ax.set_xlim(-0.7, w - 0.7)
         ax.set_ylim(h - 0.7, -0.7)
         ax.set_aspect("equal")
         ax.set_xticks([])
         ax.set_yticks([])
-        ax.set_title(
-            f"{label}\nseed {seed}: {n} episodes, {step:,} steps (a state every {big_h})",
-            fontsize=8,
-        )
-    fig.suptitle(
-        "replay buffer: early episodes light, recent dark (goal: red circle, start: green)",
-        fontsize=9,
-    )
+        ax.set_title(panel_title, fontsize=8)
+    fig.suptitle(title, fontsize=9)
     _save(fig, path, top=1.0 - 0.06 / rows)
-    return True
 
 
 def _clean(v: Any) -> Any:
