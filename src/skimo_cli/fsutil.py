@@ -23,7 +23,10 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO[A
         raise ValueError(f"atomic_open supports 'wb' and 'w', not {mode!r}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.name}.", dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.name}.", dir=path.parent)
+    except OSError as e:  # name the file the caller asked for, not the temporary one
+        raise named_os_error(e, path, replace=True) from e
     try:
         with os.fdopen(fd, mode, encoding="utf-8" if mode == "w" else None) as f:
             yield f
@@ -31,10 +34,25 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO[A
             os.fsync(f.fileno())
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600; give the file normal permissions
         os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
+    except BaseException as e:
+        with contextlib.suppress(OSError):
             os.unlink(tmp)
+        if isinstance(e, OSError) and e.filename is None:
+            raise named_os_error(e, path) from e
         raise
+
+
+def named_os_error(e: OSError, path: str | os.PathLike[str], *, replace: bool = False) -> OSError:
+    """``e`` with ``path`` as its file name (a failed ``write`` names none); else ``e`` itself.
+
+    ``replace`` also replaces a name the system gave (a temporary file's).
+    """
+    if e.errno is None or (e.filename is not None and not replace):
+        return e
+    try:
+        return type(e)(e.errno, e.strerror, str(path))
+    except TypeError:  # a subclass with another constructor
+        return OSError(e.errno, e.strerror, str(path))
 
 
 def _umask() -> int:

@@ -79,6 +79,26 @@ def test_corrupt_file_detected_by_checksum(tmp_path):
         load_dataset(tmp_path / "d")
 
 
+def test_corrupt_dataset_names_the_command_that_re_creates_it(tmp_path, monkeypatch):
+    monkeypatch.setenv("SKIMO_DATA_DIR", str(tmp_path / "root"))
+    for root, where in ((tmp_path / "root", ""), (tmp_path / "my data", " --data-dir ")):
+        save_dataset(from_trajectories(_trajs(), {"env": "kitchen"}), root / "kitchen")
+        arr = root / "kitchen" / formats.ARRAYS_FILE
+        raw = bytearray(arr.read_bytes())
+        raw[len(raw) // 2] ^= 0xFF
+        arr.write_bytes(bytes(raw))
+        with pytest.raises(DataError) as err:
+            load_dataset(root / "kitchen")
+        hint = f"`skimo data fetch kitchen --force{where}"
+        assert hint in err.value.message, err.value.message
+        if where:
+            assert f"--data-dir '{root}'`" in err.value.message
+    save_dataset(from_trajectories(_trajs(), {"env": "maze"}), tmp_path / "custom")
+    (tmp_path / "custom" / formats.ARRAYS_FILE).write_bytes(b"x")
+    with pytest.raises(DataError, match="e.g. `skimo data fetch maze --force`"):
+        load_dataset(tmp_path / "custom")
+
+
 def test_truncated_archive(tmp_path):
     save_dataset(from_trajectories(_trajs()), tmp_path / "d")
     arr = tmp_path / "d" / formats.ARRAYS_FILE

@@ -40,13 +40,50 @@ def print_json(obj: Any) -> None:
     sys.stdout.flush()
 
 
+# Where each command writes (its parameter, the option that moves it, the default root), for
+# the "write elsewhere" advice of an OS error; commands not listed get generic advice.
+_OUTPUT_OPTIONS: dict[str, tuple[str, str, str | None]] = {
+    "pretrain": ("runs_dir", "--runs-dir DIR or SKIMO_RUNS_DIR", "runs"),
+    "train": ("runs_dir", "--runs-dir DIR or SKIMO_RUNS_DIR", "runs"),
+    "ablate": ("out", "--out DIR or --runs-dir DIR", "runs"),
+    "eval": ("out", "--out DIR", None),
+    "report": ("out", "--out DIR", None),
+    "fetch": ("data_dir", "--data-dir DIR or SKIMO_DATA_DIR", "data"),
+}
+
+
+def os_error_to_skimo(e: OSError, command: str, params: dict[str, Any]) -> SkimoError:
+    """Map an ``OSError`` escaping ``command`` (called with ``params``) to a one-line error."""
+    from skimo_cli.errors import from_os_error
+
+    spec = _OUTPUT_OPTIONS.get(command)
+    if spec is None:
+        return from_os_error(e)
+    param, option, root = spec
+    where = params.get(param)
+    if where is None and root is not None:
+        from skimo_cli.paths import data_root, runs_root
+
+        if root == "runs":
+            where = runs_root(params.get("runs_dir"))
+        else:
+            where = data_root(params.get("data_dir"))
+    return from_os_error(e, elsewhere=option, where=None if where is None else str(where))
+
+
 def guarded(fn: F) -> F:
-    """Turn a :class:`SkimoError` into one line per problem on stderr and its exit code."""
+    """Turn a :class:`SkimoError` into one line per problem on stderr and its exit code.
+
+    An ``OSError`` (read-only or full disk, permissions...) becomes one such line too.
+    """
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
-            return fn(*args, **kwargs)
+            try:
+                return fn(*args, **kwargs)
+            except OSError as e:  # typer passes every parameter by keyword
+                raise os_error_to_skimo(e, fn.__name__.rstrip("_"), kwargs) from None
         except SkimoError as e:
             con = err_console()
             lines = e.problems if isinstance(e, PresetError) and e.problems else [e.message]

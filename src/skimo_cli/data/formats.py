@@ -20,6 +20,7 @@ import contextlib
 import datetime as _dt
 import json
 import os
+import shlex
 import shutil
 import tempfile
 import zipfile
@@ -221,6 +222,25 @@ def resolve_dataset_path(dataset: str | os.PathLike[str], data_dir: str | None =
     return candidate
 
 
+FETCHABLE = ("maze", "kitchen", "calvin")  # the names `skimo data fetch` creates
+
+
+def _refetch_hint(directory: Path, manifest: dict[str, Any]) -> str:
+    """The command that re-creates the dataset at ``directory`` (name, and root when not default)."""
+    name = directory.name
+    if name not in FETCHABLE:
+        env = manifest.get("env")
+        env = env if env in FETCHABLE else "<maze|kitchen|calvin>"
+        return f"re-create it (e.g. `skimo data fetch {env} --force`) and point at the new copy"
+    root = directory.parent
+    try:
+        default = root.resolve() == data_root().resolve()
+    except OSError:
+        default = False
+    where = "" if default else f" --data-dir {shlex.quote(str(root))}"
+    return f"re-create it with `skimo data fetch {name} --force{where}`"
+
+
 def load_dataset(
     dataset: str | os.PathLike[str], data_dir: str | None = None, *, verify: bool = True
 ) -> Dataset:
@@ -233,7 +253,7 @@ def load_dataset(
     if not mpath.is_file() or not apath.is_file():
         raise DataError(
             f"{directory} is not a skimo dataset (needs {MANIFEST_FILE} and {ARRAYS_FILE}); "
-            "re-create it with `skimo data fetch`"
+            f"{_refetch_hint(directory, {})}"
         )
     try:
         manifest = json.loads(mpath.read_text(encoding="utf-8"))
@@ -249,7 +269,7 @@ def load_dataset(
     if verify and manifest.get("data_sha256") and sha256_file(apath) != manifest["data_sha256"]:
         raise DataError(
             f"{apath}: sha256 does not match the manifest (corrupt or modified file); "
-            "re-create it with `skimo data fetch --force`"
+            f"{_refetch_hint(directory, manifest)}"
         )
     try:
         with np.load(apath, allow_pickle=False) as z:

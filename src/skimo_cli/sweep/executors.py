@@ -149,6 +149,11 @@ def run_cell(spec: dict[str, Any]) -> dict[str, Any]:
         result = _run_cell(spec, runs_dir)
     except SkimoError as e:
         result = {"status": "failed", "error": _error_text(e), "exit_code": e.exit_code}
+    except OSError as e:  # read-only or full disk...: the same one line as at the CLI
+        from skimo_cli.errors import from_os_error
+
+        err = from_os_error(e, elsewhere="--out DIR or --runs-dir DIR", where=str(runs_dir))
+        result = {"status": "failed", "error": _error_text(err), "exit_code": err.exit_code}
     except KeyboardInterrupt:  # inline Ctrl-C or a cancelled Ray task: record, then go on up
         _write_status(
             runs_dir, {**base, "status": "stopped", "error": "interrupted", "ended_at": _now()}
