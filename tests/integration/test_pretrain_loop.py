@@ -320,6 +320,112 @@ def test_ctrl_c_stops_cleanly_with_final_checkpoint(tmp_path, data_root):
     assert "stopping after this step" in err
 
 
+def _start_pretrain(tmp_path, data_root, *extra):
+    """`skimo pretrain` on the tiny overlay as a real process, for a kill -9."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "SKIMO_DATA_DIR": str(data_root), "SKIMO_RUNS_DIR": str(tmp_path / "runs")}
+    cmd = [
+        sys.executable,
+        "-m",
+        "skimo_cli.cli.app",
+        "pretrain",
+        *TINY,
+        *extra,
+        "--steps",
+        "100000",
+    ]
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+def _kill(proc):
+    import signal
+
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+
+
+def _mcap_steps(run, topic="/pretrain/train"):
+    """The steps of ``topic`` over every MCAP file of the run, in file order."""
+    return [m["step"] for f in sorted((run / "logs").glob("pretrain-*.mcap"))
+            for t, _s, m, _ in read_messages(f) if t == topic]  # fmt: skip
+
+
+@pytest.mark.slow
+def test_kill_9_after_20_s_keeps_every_message_older_than_the_flush_interval(tmp_path, data_root):
+    import time
+
+    from skimo_cli.runlog.mcap_log import FLUSH_SECONDS
+
+    start = time.monotonic()
+    proc = _start_pretrain(tmp_path, data_root)
+    seen: dict[int, float] = {}  # train step -> when its metrics line appeared
+    try:
+        while time.monotonic() - start < 20:
+            assert proc.poll() is None, proc.stderr.read()
+            for path in (tmp_path / "runs").rglob("metrics.jsonl"):
+                for m in read_metrics(path.parent):
+                    if m["phase"] == "train":
+                        seen.setdefault(m["step"], time.monotonic())
+            time.sleep(0.05)
+        killed_at = time.monotonic()
+        _kill(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    (run,) = (tmp_path / "runs" / "maze").iterdir()
+    (log,) = (run / "logs").glob("*.mcap")
+    old = sorted(s for s, t in seen.items() if t < killed_at - FLUSH_SECONDS - 0.5)
+    assert len(old) >= 3, seen  # the run got far enough for the check to mean something
+    in_log = _mcap_steps(run)
+    assert set(old) <= set(in_log) and in_log == sorted(set(in_log))
+    report = check_mcap(log)
+    assert not report["ok"] and not report["closed"] and report["messages"] > 0
+    assert report["last_step"] >= old[-1] and "not closed cleanly" in report["problem"]
+
+
+def test_kill_9_then_resume_logs_every_step_once(tmp_path, data_root):
+    """A kill after the log got past the checkpoint: the resumed run's log starts at the
+    checkpoint, no step twice, `logs check` passes."""
+    import time
+
+    proc = _start_pretrain(tmp_path, data_root, "--set", "pretrain.checkpoint_every=12")
+    try:
+        deadline = time.monotonic() + 120
+        while True:  # until the killed file will hold steps past the latest checkpoint
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+            runs = list((tmp_path / "runs").rglob("checkpoints/latest"))
+            if not runs:
+                continue
+            run = runs[0].parent.parent
+            ckpt_step = int(runs[0].read_text().strip().split("_")[1].split(".")[0])
+            if max(_mcap_steps(run), default=0) > ckpt_step:
+                break
+        _kill(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    ckpt_step = load_checkpoint(run)["step"]
+    killed_steps = _mcap_steps(run)
+    assert killed_steps[-1] > ckpt_step  # these would appear twice after the resume
+    res = runner.invoke(app, ["pretrain", "--resume", str(run), "--steps", str(ckpt_step + 6),
+                              "--data-dir", str(data_root), "--json"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    metrics_steps = [m["step"] for m in read_metrics(run) if m["phase"] == "train"]
+    assert _mcap_steps(run) == metrics_steps == list(range(2, ckpt_step + 7, 2))
+    val_steps = [m["step"] for m in read_metrics(run) if m["phase"] == "val"]
+    assert _mcap_steps(run, "/pretrain/val") == val_steps == sorted(set(val_steps))
+    checked = runner.invoke(app, ["logs", "check", str(run), "--json"])
+    assert checked.exit_code == 0, checked.output
+    files = json.loads(checked.stdout)["files"]
+    assert len(files) == 2 and files[0]["last_step"] == ckpt_step
+
+
 def test_logs_check(tmp_path, data_root):
     res = runner.invoke(
         app,

@@ -10,24 +10,41 @@ Messages are JSON with JSON-Schema schemas:
 
 Every file carries the run manifest as MCAP metadata (``skimo.run``) and the resolved preset as
 an attachment (``config.yaml``); always writing both also avoids the empty summary-offset
-groups that strict checkers reject. Files are written in 1 MiB zstd chunks, so after a kill
-every complete chunk stays readable (:func:`read_messages` falls back to the non-seeking
-reader), and :class:`McapLog` closes itself on exit and on exceptions (use it as a context
-manager; the loops also close it from their signal handlers).
+groups that strict checkers reject. :class:`McapLog` closes itself on exit and on exceptions
+(use it as a context manager; the loops stop on a signal and close it).
+
+Crash safety: the header, the manifest and the preset reach the file at once; messages are
+gathered in zstd chunks of up to 1 MiB, and the chunk in progress is finished and handed to the
+operating system every ``flush_seconds`` (5 s; a background thread) or every
+``flush_messages`` messages (1,000), whichever comes first. A process killed with SIGKILL
+therefore keeps every message older than the flush interval (not a power cut: there is no
+fsync). :func:`read_messages` and :func:`check_mcap` recover the complete chunks of such a
+file; :func:`cut_logs` makes a run's logs end at its checkpoint before a resumed run appends
+its own file, and a log that received no message is removed when it is closed.
 """
 
 from __future__ import annotations
 
+import re
 import struct
+import threading
 import time
 import zlib
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import orjson
 from mcap.reader import NonSeekingReader, make_reader
+from mcap.records import Attachment, Channel, Chunk, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
+
+from skimo_cli.fsutil import atomic_open
+
+FLUSH_SECONDS = 5.0  # the chunk in progress reaches the file at least this often ...
+FLUSH_MESSAGES = 1000  # ... and after at most this many messages
 
 NUMBERS_SCHEMA = {
     "type": "object",
@@ -161,7 +178,11 @@ def line_strip_scene(
 
 
 class McapLog:
-    """An MCAP file of JSON messages; channels and schemas are registered on first use."""
+    """An MCAP file of JSON messages; channels and schemas are registered on first use.
+
+    ``flush_seconds`` / ``flush_messages`` bound what a killed process loses (see the module
+    docstring); ``flush_seconds=None`` leaves the time-based flush out (no thread).
+    """
 
     def __init__(
         self,
@@ -170,9 +191,16 @@ class McapLog:
         manifest: dict[str, Any],
         config_yaml: str,
         chunk_size: int = 1 << 20,
+        flush_seconds: float | None = FLUSH_SECONDS,
+        flush_messages: int = FLUSH_MESSAGES,
     ) -> None:
+        if flush_seconds is not None and flush_seconds <= 0:
+            raise ValueError(f"flush_seconds must be positive or None (got {flush_seconds})")
+        if flush_messages <= 0:
+            raise ValueError(f"flush_messages must be positive (got {flush_messages})")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.flush_seconds, self.flush_messages = flush_seconds, flush_messages
         self._fh = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         self._writer = Writer(
             self._fh,
@@ -196,7 +224,40 @@ class McapLog:
             media_type="application/yaml",
             data=config_yaml.encode(),
         )
+        self._fh.flush()  # header, manifest and preset are on disk before the first message
         self._closed = False
+        self._unflushed = 0  # messages added since the last flush
+        self._lock = threading.Lock()  # the writer is used by the caller and the flush thread
+        self._flush_error: BaseException | None = None
+        self._stop = threading.Event()
+        self._flusher: threading.Thread | None = None
+        if flush_seconds is not None:
+            self._flusher = threading.Thread(
+                target=self._flush_periodically, name=f"mcap-flush {self.path.name}", daemon=True
+            )
+            self._flusher.start()
+
+    def _flush_periodically(self) -> None:
+        assert self.flush_seconds is not None
+        while not self._stop.wait(self.flush_seconds):
+            try:
+                self.flush()
+            except BaseException as e:  # noqa: BLE001 - re-raised by the caller's next call
+                self._flush_error = e
+                return
+
+    def _raise_flush_error(self) -> None:
+        if self._flush_error is not None:
+            error, self._flush_error = self._flush_error, None
+            raise error
+
+    def flush(self) -> None:
+        """Finish the chunk in progress and hand everything written so far to the OS."""
+        with self._lock:
+            if self._closed or not self._unflushed:
+                return
+            self._writer.flush()
+            self._unflushed = 0
 
     def _channel(self, topic: str, schema_name: str, schema: dict[str, Any]) -> int:
         cid = self._channels.get(topic)
@@ -224,14 +285,24 @@ class McapLog:
         """Write one JSON message (NumPy arrays are serialised directly by orjson)."""
         if self._closed:
             raise RuntimeError(f"{self.path} is closed")
-        cid = self._channel(topic, schema_name, schema or NUMBERS_SCHEMA)
-        seq = self._seq.get(cid, 0)
-        self._seq[cid] = seq + 1
+        self._raise_flush_error()
         data = orjson.dumps(message, option=orjson.OPT_SERIALIZE_NUMPY, default=_json_default)
-        self._writer.add_message(
-            channel_id=cid, log_time=log_time_ns, data=data, publish_time=log_time_ns, sequence=seq
-        )
-        self.messages += 1
+        with self._lock:
+            cid = self._channel(topic, schema_name, schema or NUMBERS_SCHEMA)
+            seq = self._seq.get(cid, 0)
+            self._seq[cid] = seq + 1
+            self._writer.add_message(
+                channel_id=cid,
+                log_time=log_time_ns,
+                data=data,
+                publish_time=log_time_ns,
+                sequence=seq,
+            )
+            self.messages += 1
+            self._unflushed += 1
+            if self._unflushed >= self.flush_messages:
+                self._writer.flush()
+                self._unflushed = 0
 
     def scene(self, topic: str, scene: dict[str, Any], *, log_time_ns: int) -> None:
         self.log(
@@ -243,14 +314,22 @@ class McapLog:
         )
 
     def close(self) -> None:
-        """Write the summary and close the file (idempotent)."""
+        """Write the summary and close the file (idempotent); a file without messages is
+        removed instead, so no run keeps an empty log."""
         if self._closed:
             return
-        self._closed = True
-        try:
-            self._writer.finish()
-        finally:
-            self._fh.close()
+        self._stop.set()
+        if self._flusher is not None:
+            self._flusher.join()
+        with self._lock:
+            self._closed = True
+            try:
+                self._writer.finish()
+            finally:
+                self._fh.close()
+                if self.messages == 0:
+                    self.path.unlink(missing_ok=True)
+        self._raise_flush_error()
 
     def __enter__(self) -> McapLog:
         return self
@@ -320,21 +399,95 @@ def _verify_whole_file_crcs(raw: bytes) -> str | None:
     return None
 
 
+@dataclass
+class _Scan:
+    """Everything a linear read of a file found, up to its end or its first unreadable byte."""
+
+    size: int = 0
+    closed: bool = False  # footer and closing magic read
+    chunks: int = 0  # complete chunks (CRC checked)
+    end: int = 0  # offset just after the last complete record
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    metadata: list[Metadata] = field(default_factory=list)
+    attachments: list[Attachment] = field(default_factory=list)
+    messages: list[Message] = field(default_factory=list)
+
+
+def _scan(path: Path) -> _Scan:
+    """Read a file record by record, as a killed writer left it: stop at the first record that
+    is incomplete or fails its CRC, keeping everything before it."""
+    scan = _Scan(size=path.stat().st_size)
+
+    def take(record: Any) -> None:
+        if isinstance(record, Schema):
+            scan.schemas[record.id] = record
+        elif isinstance(record, Channel):
+            scan.channels[record.id] = record
+        elif isinstance(record, Message):
+            scan.messages.append(record)
+
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f, emit_chunks=True).records:
+                if isinstance(record, Chunk):
+                    inner = breakup_chunk(record, validate_crc=True)
+                    scan.chunks += 1
+                    for r in inner:
+                        take(r)
+                elif isinstance(record, Metadata):
+                    scan.metadata.append(record)
+                elif isinstance(record, Attachment):
+                    scan.attachments.append(record)
+                else:
+                    take(record)
+                if not isinstance(record, Footer):
+                    scan.end = f.tell()
+            scan.closed = True
+        except Exception:  # noqa: BLE001 - a cut or damaged record: keep what came before
+            pass
+    return scan
+
+
+def _last_step(messages: list[tuple[int, bytes]]) -> int | None:
+    """The ``step`` field of the latest message that has one (by log time, then file order)."""
+    for i in sorted(range(len(messages)), key=lambda i: (messages[i][0], i), reverse=True):
+        try:
+            step = orjson.loads(messages[i][1]).get("step")
+        except (orjson.JSONDecodeError, AttributeError):
+            continue
+        if isinstance(step, int):
+            return step
+    return None
+
+
 def check_mcap(path: str | Path) -> dict[str, Any]:
     """Verify one file: summary present, CRCs valid, message count equals the statistics.
 
-    Returns ``{"path", "ok", "messages", "topics": {topic: count}, "problem"}``.
+    Returns ``{"path", "ok", "closed", "messages", "topics": {topic: count}, "chunks",
+    "last_log_time_ns", "last_step", "unreadable_bytes", "problem"}``. A file its writer never
+    closed (a killed run) is not ok; its complete chunks are recovered and counted: messages,
+    topics, chunks, the last log time and step they reach, the bytes after them.
     """
     path = Path(path)
     out: dict[str, Any] = {
         "path": str(path),
         "ok": False,
+        "closed": False,
         "messages": 0,
         "topics": {},
+        "chunks": 0,
+        "last_log_time_ns": None,
+        "last_step": None,
+        "unreadable_bytes": 0,
         "problem": None,
     }
     try:
-        problem = _verify_whole_file_crcs(path.read_bytes())
+        raw = path.read_bytes()
+        if not raw.endswith(_MAGIC):
+            return _report_unclosed(path, out)
+        out["closed"] = True
+        problem = _verify_whole_file_crcs(raw)
         if problem is not None:
             out["problem"] = problem
             return out
@@ -342,19 +495,170 @@ def check_mcap(path: str | Path) -> dict[str, Any]:
             reader = make_reader(f, validate_crcs=True)
             summary = reader.get_summary()
             if summary is None or summary.statistics is None:
-                out["problem"] = "no summary (file not closed: the run was killed?)"
+                out["problem"] = "no summary statistics"
                 return out
             topics: dict[str, int] = {}
-            n = 0
-            for _schema, channel, _msg in reader.iter_messages(log_time_order=False):
+            times: list[tuple[int, bytes]] = []
+            for _schema, channel, msg in reader.iter_messages(log_time_order=False):
                 topics[channel.topic] = topics.get(channel.topic, 0) + 1
-                n += 1
-            if n != summary.statistics.message_count:
+                times.append((msg.log_time, msg.data))
+            stats = summary.statistics
+            if len(times) != stats.message_count:
                 out["problem"] = (
-                    f"{n} messages read but statistics say {summary.statistics.message_count}"
+                    f"{len(times)} messages read but statistics say {stats.message_count}"
                 )
                 return out
-            out.update(ok=True, messages=n, topics=topics)
+            out.update(
+                ok=True,
+                messages=len(times),
+                topics=topics,
+                chunks=stats.chunk_count,
+                last_log_time_ns=max((t for t, _ in times), default=None),
+                last_step=_last_step(times),
+            )
     except Exception as e:  # noqa: BLE001 - any reader failure is a corrupt file
         out["problem"] = f"unreadable: {type(e).__name__}: {e}"
     return out
+
+
+def _report_unclosed(path: Path, out: dict[str, Any]) -> dict[str, Any]:
+    """``check_mcap`` for a file without its closing records: what can be recovered from it."""
+    if path.stat().st_size == 0:
+        out["problem"] = "empty file (0 bytes): the writer stopped before writing its header"
+        return out
+    scan = _scan(path)
+    if scan.end == 0:
+        out["problem"] = "no MCAP header: not an MCAP file, or cut inside its first record"
+        out["unreadable_bytes"] = scan.size
+        return out
+    topics: dict[str, int] = {}
+    for m in scan.messages:
+        topic = scan.channels[m.channel_id].topic if m.channel_id in scan.channels else "?"
+        topics[topic] = topics.get(topic, 0) + 1
+    times = [(m.log_time, m.data) for m in scan.messages]
+    last_time = max((t for t, _ in times), default=None)
+    out.update(
+        messages=len(times),
+        topics=topics,
+        chunks=scan.chunks,
+        last_log_time_ns=last_time,
+        last_step=_last_step(times),
+        unreadable_bytes=scan.size - scan.end,
+    )
+    reached = (
+        f" up to log time {last_time / 1e9:.3f} s (step {out['last_step']})"
+        if last_time is not None
+        else ""
+    )
+    out["problem"] = (
+        f"not closed cleanly (the run was killed?): {len(times)} messages recovered from "
+        f"{scan.chunks} complete chunks{reached}; {scan.size - scan.end} bytes after them "
+        "unreadable (`--resume` of the run cuts the file at its checkpoint and closes it)"
+    )
+    return out
+
+
+# ----------------------------------------------------------------------------- resume
+_LOG_NAME = re.compile(r"^(?P<prefix>.+)-(?P<index>\d+)\.mcap$")
+
+
+def _log_index(name: str, prefix: str) -> int | None:
+    """``NNN`` of ``<prefix>-NNN.mcap``, else None."""
+    m = _LOG_NAME.match(name)
+    return int(m["index"]) if m and m["prefix"] == prefix else None
+
+
+def log_files(logs: Path, prefix: str) -> list[tuple[int, Path]]:
+    """``(index, path)`` of the ``<prefix>-NNN.mcap`` files in ``logs``, in index order."""
+    found = []
+    for p in Path(logs).glob(f"{prefix}-*.mcap"):
+        index = _log_index(p.name, prefix)
+        if index is not None:
+            found.append((index, p))
+    return sorted(found)
+
+
+def next_log_path(logs: Path, prefix: str) -> Path:
+    """The file a (resumed) run writes next: one index past the highest there."""
+    files = log_files(logs, prefix)
+    index = files[-1][0] + 1 if files else 0
+    return Path(logs) / f"{prefix}-{index:03d}.mcap"
+
+
+def log_position(log: McapLog) -> dict[str, Any]:
+    """Where a log stands, for a checkpoint: flushed first, so the file holds all of it."""
+    log.flush()
+    return {"file": log.path.name, "messages": log.messages}
+
+
+def cut_logs(logs: Path, prefix: str, position: dict[str, Any] | None) -> None:
+    """Make a run's logs end where its checkpoint was written (``position``, from
+    :func:`log_position`), before the resumed run appends a file of its own: the checkpoint's
+    file keeps its first ``messages`` messages (rewritten, closed, under a temporary name then
+    renamed, when it holds more or was never closed), later files are removed, and so is a file
+    left without messages. Without a position (an older checkpoint) nothing changes.
+    """
+    if not position:
+        return
+    name, keep = str(position["file"]), int(position["messages"])
+    at = _log_index(name, prefix)
+    if at is None:
+        return
+    for index, path in log_files(logs, prefix):
+        if index > at:
+            path.unlink()
+    path = Path(logs) / name
+    if path.exists():
+        truncate_log(path, keep)
+
+
+def truncate_log(path: Path, keep: int) -> None:
+    """Keep the first ``keep`` messages of ``path`` (in file order) in a cleanly closed file;
+    remove the file if none remain. A closed file with exactly ``keep`` messages is left as is."""
+    scan = _scan(path)
+    if scan.closed and len(scan.messages) == keep:
+        return
+    kept = scan.messages[:keep]
+    if not kept:
+        path.unlink()
+        return
+    with atomic_open(path, "wb") as f:
+        writer = Writer(f, compression=CompressionType.ZSTD, enable_data_crcs=True)
+        writer.start(profile="", library="skimo")
+        for meta in scan.metadata:
+            writer.add_metadata(meta.name, meta.metadata)
+        for att in scan.attachments:
+            writer.add_attachment(
+                create_time=att.create_time,
+                log_time=att.log_time,
+                name=att.name,
+                media_type=att.media_type,
+                data=att.data,
+            )
+        schema_ids: dict[int, int] = {}
+        channel_ids: dict[int, int] = {}
+        for m in kept:
+            if m.channel_id not in channel_ids:
+                channel = scan.channels[m.channel_id]
+                sid = 0
+                if channel.schema_id:
+                    if channel.schema_id not in schema_ids:
+                        schema = scan.schemas[channel.schema_id]
+                        schema_ids[channel.schema_id] = writer.register_schema(
+                            name=schema.name, encoding=schema.encoding, data=schema.data
+                        )
+                    sid = schema_ids[channel.schema_id]
+                channel_ids[m.channel_id] = writer.register_channel(
+                    topic=channel.topic,
+                    message_encoding=channel.message_encoding,
+                    schema_id=sid,
+                    metadata=channel.metadata,
+                )
+            writer.add_message(
+                channel_id=channel_ids[m.channel_id],
+                log_time=m.log_time,
+                data=m.data,
+                publish_time=m.publish_time,
+                sequence=m.sequence,
+            )
+        writer.finish()

@@ -19,15 +19,17 @@ def check(
 ) -> None:
     """Summary present, CRCs valid, message count = statistics, for every MCAP file of a run.
 
-    Exit code 0 when every file is sound, 3 when any is not (e.g. a run killed before it could
-    close its log: its complete chunks are still readable).
+    Exit code 0 when every file is sound, 3 when any is not. A file its writer never closed (a
+    killed run) is recovered as far as it goes: the messages of its complete chunks, the last
+    log time and step they reach, the bytes after them (`--resume` cuts such a file at the
+    checkpoint and closes it).
     """
     report = api.logs_check(run)
     if json_:
         print_json(report)
     else:
         table = Table(title=f"MCAP files of {run}", title_justify="left")
-        for col in ("file", "ok", "messages", "topics", "problem"):
+        for col in ("file", "ok", "messages", "last step", "topics", "problem"):
             table.add_column(col, overflow="fold")
         for f in report["files"]:
             topics = ", ".join(f"{t} {n}" for t, n in sorted(f["topics"].items()))
@@ -35,6 +37,7 @@ def check(
                 f["path"],
                 "yes" if f["ok"] else "[red]no[/]",
                 str(f["messages"]),
+                "" if f["last_step"] is None else str(f["last_step"]),
                 topics,
                 f["problem"] or "",
             )

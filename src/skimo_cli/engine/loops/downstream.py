@@ -36,7 +36,13 @@ from skimo_cli.engine.rl_learner import RLLearner
 from skimo_cli.envs.factory import env_spec, make_env
 from skimo_cli.fsutil import atomic_write_json
 from skimo_cli.presets import Preset, preset_to_dict
-from skimo_cli.runlog.mcap_log import McapLog, line_strip_scene
+from skimo_cli.runlog.mcap_log import (
+    McapLog,
+    cut_logs,
+    line_strip_scene,
+    log_position,
+    next_log_path,
+)
 from skimo_cli.runlog.metrics import MetricsWriter
 from skimo_cli.runlog.rundir import CONFIG, read_manifest
 
@@ -90,6 +96,8 @@ class TrainRun:
         self.next_checkpoint = self.rl.checkpoint_every
         self.next_plan_log = 0
         self.env_seeded = False
+        self.mcap: McapLog | None = None  # the open log while run_until runs
+        self.log_position: dict[str, Any] | None = None  # the restored checkpoint's log position
         self.recent_scores: list[float] = []
         if resume:
             self._restore()
@@ -123,6 +131,8 @@ class TrainRun:
                 "recent_scores": list(self.recent_scores),
             },
         }
+        if self.mcap is not None:  # where the log stands, so a resumed run continues it there
+            payload["log"] = self.log_position = log_position(self.mcap)
         return save_checkpoint(self.run, payload)
 
     def _restore(self) -> None:
@@ -149,6 +159,7 @@ class TrainRun:
             setattr(self, key, int(loop[key]))
         self.burst_done = bool(loop["burst_done"])
         self.recent_scores = [float(x) for x in loop["recent_scores"]]
+        self.log_position = ckpt.get("log")
 
     # -- updates -------------------------------------------------------------------------------
     def _update_round(self) -> dict[str, float]:
@@ -311,18 +322,19 @@ class TrainRun:
 
     # -- the loop ------------------------------------------------------------------------------
     def _open_log(self) -> McapLog:
-        logs = self.run / "logs"
-        index = len(list(logs.glob("train-*.mcap"))) if logs.exists() else 0
-        return McapLog(
-            logs / f"train-{index:03d}.mcap",
+        self.mcap = McapLog(
+            next_log_path(self.run / "logs", "train"),
             manifest=read_manifest(self.run),
             config_yaml=(self.run / CONFIG).read_text(encoding="utf-8"),
         )
+        return self.mcap
 
     def run_until(self, total_steps: int, hooks: TrainHooks | None = None) -> dict[str, Any]:
         hooks = hooks or TrainHooks()
         if self.env_step > 0:
             MetricsWriter.truncate_after(self.run, self.env_step)
+            # resumed: the logs end where the checkpoint is (no repeated steps)
+            cut_logs(self.run / "logs", "train", self.log_position)
         metrics = MetricsWriter(self.run)
         mcap = self._open_log()
         file_start = self.env_step
@@ -331,6 +343,10 @@ class TrainRun:
         t0, s0 = time.perf_counter(), self.env_step
         try:
             while self.env_step < total_steps:
+                if self.env_step - file_start >= self.rl.log_rotate_steps:
+                    mcap.close()  # a new file only when an episode follows: none stays empty
+                    mcap = self._open_log()
+                    file_start = self.env_step
                 self.run_episode(mcap, metrics, hooks)
                 if self.env_step >= self.next_eval:
                     ev = self.evaluate(self.rl.eval_episodes)
@@ -351,16 +367,13 @@ class TrainRun:
                     while self.next_checkpoint <= self.env_step:
                         self.next_checkpoint += self.rl.checkpoint_every
                     self.checkpoint()
-                if self.env_step - file_start >= self.rl.log_rotate_steps:
-                    mcap.close()
-                    mcap = self._open_log()
-                    file_start = self.env_step
                 if hooks.should_stop():
                     stopped = True
                     break
             ckpt = self.checkpoint()
         finally:
             metrics.close()
+            self.mcap = None
             mcap.close()
         elapsed = time.perf_counter() - t0
         summary = {

@@ -39,7 +39,13 @@ from skimo_cli.engine.world_model import SkiMoModel, build_model
 from skimo_cli.errors import CheckpointError, DataError
 from skimo_cli.fsutil import atomic_write_json
 from skimo_cli.presets import Preset, preset_to_dict
-from skimo_cli.runlog.mcap_log import McapLog, line_strip_scene
+from skimo_cli.runlog.mcap_log import (
+    McapLog,
+    cut_logs,
+    line_strip_scene,
+    log_position,
+    next_log_path,
+)
 from skimo_cli.runlog.metrics import MetricsWriter
 from skimo_cli.runlog.rundir import CONFIG, read_manifest
 
@@ -170,6 +176,8 @@ class PretrainRun:
         self.rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,)))
         self.gen = torch.Generator(device="cpu").manual_seed(seed + 1)
         self.step = 0
+        self.mcap: McapLog | None = None  # the open log while run_until runs
+        self.log_position: dict[str, Any] | None = None  # the restored checkpoint's log position
         self.accum: dict[str, float] = {}
         self.accum_count = 0
         self.data_sha256 = str(dataset.manifest.get("data_sha256", ""))
@@ -193,6 +201,8 @@ class PretrainRun:
             "rng": {"numpy": rng_state(self.rng), "torch": self.gen.get_state()},
             "accum": {"sums": dict(self.accum), "count": self.accum_count},
         }
+        if self.mcap is not None:  # where the log stands, so a resumed run continues it there
+            payload["log"] = self.log_position = log_position(self.mcap)
         return save_checkpoint(self.run, payload)
 
     def _restore(self) -> None:
@@ -211,6 +221,7 @@ class PretrainRun:
         self.step = int(ckpt["step"])
         self.accum = dict(ckpt["accum"]["sums"])
         self.accum_count = int(ckpt["accum"]["count"])
+        self.log_position = ckpt.get("log")
 
     # -- one step ------------------------------------------------------------------------------
     def train_step(self) -> dict[str, float]:
@@ -262,13 +273,15 @@ class PretrainRun:
         if self.step > 0:
             MetricsWriter.truncate_after(self.run, self.step)
         logs = self.run / "logs"
-        index = len(list(logs.glob("pretrain-*.mcap"))) if logs.exists() else 0
+        if self.step > 0:  # resumed: the logs end where the checkpoint is (no repeated steps)
+            cut_logs(logs, "pretrain", self.log_position)
         manifest = read_manifest(self.run)
         mcap = McapLog(
-            logs / f"pretrain-{index:03d}.mcap",
+            next_log_path(logs, "pretrain"),
             manifest=manifest,
             config_yaml=(self.run / CONFIG).read_text(encoding="utf-8"),
         )
+        self.mcap = mcap
         metrics = MetricsWriter(self.run)
         last_val: dict[str, float] = {}
         last_train: dict[str, float] = {}
@@ -308,6 +321,7 @@ class PretrainRun:
             ckpt = self.checkpoint()
         finally:
             metrics.close()
+            self.mcap = None
             mcap.close()
         summary = {
             "kind": "pretrain",
