@@ -534,13 +534,9 @@ def _last_step(run: Path) -> int:
 
 
 def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+    from skimo_cli.runlog.lock import pid_alive
+
+    return pid_alive(pid)
 
 
 def _newest_mtime(run: Path) -> float:
@@ -734,28 +730,10 @@ def write_sweep(
 @contextmanager
 def sweep_lock(out: Path) -> Iterator[None]:
     """One driver per OUT at a time (a stale lock of a dead process on this host is taken over)."""
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / LOCK_FILE
-    me = {"pid": os.getpid(), "host": socket.gethostname()}
-    for _ in range(2):
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            holder = _read_json(path) or {}
-            if holder.get("host") == me["host"] and not _pid_alive(int(holder.get("pid", -1))):
-                path.unlink(missing_ok=True)  # its driver died
-                continue
-            raise UsageError(
-                f"{out} is in use by another skimo ablate (pid {holder.get('pid')} on "
-                f"{holder.get('host')}); wait for it, or delete {path} if that process is gone"
-            ) from None
-        with os.fdopen(fd, "w") as f:
-            json.dump(me, f)
-        break
-    try:
+    from skimo_cli.runlog.lock import dir_lock
+
+    with dir_lock(out, "skimo ablate", name=LOCK_FILE):
         yield
-    finally:
-        path.unlink(missing_ok=True)
 
 
 def find_cell_run(cell_dir: Path, cell: PretrainCell | TrainCell) -> Path:

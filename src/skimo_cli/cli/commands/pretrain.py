@@ -55,7 +55,9 @@ def pretrain(
     resume: str | None = typer.Option(
         None,
         "--resume",
-        help="Continue the run in this directory exactly where its last checkpoint left it.",
+        help="Continue the run in this directory exactly where its last checkpoint left it, on its "
+        "recorded dataset; --steps and --set of log/validation/checkpoint cadence apply, other "
+        "changes are refused.",
     ),
     json_: bool = typer.Option(False, "--json", help="Print the run summary as JSON."),
 ) -> None:
@@ -115,6 +117,11 @@ def pretrain(
         )
     if summary.get("plot"):
         rows.append(("plot", summary["plot"]))
+    if summary.get("resume_changes"):
+        changed = summary["resume_changes"]
+        rows.append(
+            ("changed on resume", ", ".join(f"{k} {a} -> {b}" for k, (a, b) in changed.items()))
+        )
     for k, v in rows:
         table.add_row(k, v)
     out_console().print(table)

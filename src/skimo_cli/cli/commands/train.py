@@ -31,7 +31,7 @@ def train(
     pretrained: str | None = typer.Option(
         None,
         "--pretrained",
-        help="Pre-training run directory or checkpoint (default: the newest finished pre-training run of the preset).",
+        help="Pre-training run directory or checkpoint (default: the newest finished pre-training run of the preset; with --resume: where the run's pre-trained checkpoint is now, if its own copy is gone).",
     ),
     seeds: int | None = typer.Option(
         None, "--seeds", help="Train seeds 0..K-1 as separate runs and summarise over them."
@@ -51,7 +51,10 @@ def train(
         None, "--runs-dir", help="Runs root (default: $SKIMO_RUNS_DIR, else ./runs)."
     ),
     resume: str | None = typer.Option(
-        None, "--resume", help="Continue the training run in this directory exactly."
+        None,
+        "--resume",
+        help="Continue the training run in this directory exactly; --steps and --set of "
+        "eval/checkpoint cadence apply, other changes are refused.",
     ),
     json_: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
@@ -123,6 +126,9 @@ def train(
     out_console().print(table)
     for r in summary["runs"]:
         out_console().print(f"seed {r['seed']}: {r['run']}")
+        if r.get("resume_changes"):
+            changed = ", ".join(f"{k} {a} -> {b}" for k, (a, b) in r["resume_changes"].items())
+            out_console().print(f"changed on resume: {changed}")
     if "score_recent" in summary and len(summary["runs"]) > 1:
         sr = summary["score_recent"]
         out_console().print(
