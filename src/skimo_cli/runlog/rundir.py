@@ -122,12 +122,24 @@ def create_run_dir(
             "platform": platform.platform(),
             "cpus": os.cpu_count(),
             "native_kernels": _native_status(),
+            "threads": _thread_settings(),
         },
         **(extra or {}),
     }
     atomic_write_text(run / CONFIG, yaml.safe_dump(config, sort_keys=False))
     atomic_write_json(run / MANIFEST, manifest)
     return run
+
+
+def _thread_settings() -> dict[str, Any]:
+    """torch's intra-op thread count and the OpenMP settings this process runs under."""
+    import torch
+
+    return {
+        "torch_threads": torch.get_num_threads(),
+        "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY"),
+        "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS"),
+    }
 
 
 def _native_status() -> str:
