@@ -7,6 +7,7 @@ subclasses on bad input; the CLI renders them.
 
 from __future__ import annotations
 
+import errno
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -186,19 +187,24 @@ def pretrain(
 
     Fresh: ``presets[0]`` is the base preset, the rest overlays; ``--seed``/``--steps`` become
     ``seed``/``pretrain.steps`` of the resolved preset. ``resume``: continue the run in that
-    directory exactly; presets given alongside must resolve to the run's own preset.
+    directory exactly, on the dataset it recorded (``data_dir``: where it is now); ``--steps``
+    and ``--set`` of the fields in ``runlog.resume.RESUMABLE`` apply, any other change is
+    refused, and presets given alongside must resolve to the run's own preset. The run directory
+    is locked while this runs (one writer per run).
     """
+    import contextlib
     import shutil
 
     import yaml
 
-    from skimo_cli.data.formats import load_dataset
-    from skimo_cli.engine.checkpoint import diff_presets
+    from skimo_cli.data.formats import load_dataset, resolve_dataset_path
     from skimo_cli.engine.device import resolve_device
     from skimo_cli.engine.loops.pretrain import PretrainRun
     from skimo_cli.errors import CheckpointError
     from skimo_cli.paths import runs_root
-    from skimo_cli.presets import preset_from_dict, preset_to_dict
+    from skimo_cli.presets import preset_from_dict
+    from skimo_cli.runlog.lock import dir_lock
+    from skimo_cli.runlog.resume import resume_preset
     from skimo_cli.runlog.rundir import CONFIG, create_run_dir, read_manifest
 
     if steps is not None and steps <= 0:
@@ -206,75 +212,162 @@ def pretrain(
     if seed is not None and seed < 0:
         raise UsageError(f"--seed must be >= 0 (got {seed})")
     dev = resolve_device(device)
-    if resume is not None:
-        run = Path(resume).expanduser()
-        if not (run / CONFIG).is_file():
-            raise CheckpointError(
-                f"{run} is not a run directory (no {CONFIG}); give the folder `skimo pretrain` created"
+    with contextlib.ExitStack() as stack:
+        if resume is not None:
+            run = Path(resume).expanduser()
+            if not (run / CONFIG).is_file():
+                raise CheckpointError(
+                    f"{run} is not a run directory (no {CONFIG}); give the folder `skimo pretrain` created"
+                )
+            if runs_dir is not None:
+                raise UsageError(
+                    f"--runs-dir has no effect with --resume (the run stays in {run}); drop it"
+                )
+            stack.enter_context(dir_lock(run, "skimo pretrain"))
+            own = preset_from_dict(
+                yaml.safe_load((run / CONFIG).read_text(encoding="utf-8")), source=str(run / CONFIG)
             )
-        preset = preset_from_dict(
-            yaml.safe_load((run / CONFIG).read_text(encoding="utf-8")), source=str(run / CONFIG)
-        )
-        if presets or sets:
-            asked = _resolve_preset(presets, sets) if presets else None
-            if asked is not None:
-                diffs = [
-                    d
-                    for d in diff_presets(preset_to_dict(asked), preset_to_dict(preset))
-                    if not d.startswith(("pretrain.steps", "overlays"))
-                ]
-                if diffs:
-                    raise CheckpointError(
-                        f"preset mismatch on resume of {run}: "
-                        + "; ".join(diffs[:5])
-                        + (" ..." if len(diffs) > 5 else "")
-                        + " (drop --preset/--set to use the run's own)"
-                    )
-        if seed is not None and seed != preset.seed:
-            raise CheckpointError(
-                f"--seed {seed} differs from the run's seed {preset.seed}; drop --seed to resume"
+            if seed is not None and seed != own.seed:
+                raise CheckpointError(
+                    f"--seed {seed} differs from the run's seed {own.seed}; drop --seed to resume"
+                )
+            preset, changed = resume_preset(
+                own, "pretrain", run=run, presets=presets, sets=sets, steps=steps
             )
-        manifest = read_manifest(run)
-        total = steps or preset.pretrain.steps
-        ds = load_dataset(preset.env.dataset, data_dir)
-        job = PretrainRun(preset, ds, run, device=dev, seed=preset.seed, resume=True)
-        from skimo_cli.fsutil import atomic_write_json
+            manifest = read_manifest(run)
+            ds, ds_path = _resume_dataset(run, manifest, preset, data_dir)
+            job = PretrainRun(preset, ds, run, device=dev, seed=preset.seed, resume=True)
+            _record_resume(run, "pretrain", manifest, preset, changed, job.step, argv, str(dev))
+            if manifest.get("dataset", {}).get("path") != str(ds_path):
+                manifest.setdefault("dataset", {})["path"] = str(ds_path)  # where it is now
+                _write_manifest(run, manifest)
+        else:
+            extra_sets = list(sets)
+            if seed is not None:
+                extra_sets.append(f"seed={seed}")
+            if steps is not None:
+                extra_sets.append(f"pretrain.steps={steps}")
+            preset = _resolve_preset(presets, extra_sets)
+            ds_path = _absolute(resolve_dataset_path(preset.env.dataset, data_dir))
+            ds = load_dataset(ds_path)  # fail before creating anything
+            from skimo_cli.engine.loops.pretrain import check_dataset
 
-        manifest.setdefault("resumes", []).append(
-            {"at_step": job.step, "argv": argv or [], "total_steps": total}
-        )
-        atomic_write_json(run / "manifest.json", manifest)
-    else:
-        extra_sets = list(sets)
-        if seed is not None:
-            extra_sets.append(f"seed={seed}")
-        if steps is not None:
-            extra_sets.append(f"pretrain.steps={steps}")
-        preset = _resolve_preset(presets, extra_sets)
-        total = preset.pretrain.steps
-        ds = load_dataset(preset.env.dataset, data_dir)  # fail before creating anything
-        from skimo_cli.engine.loops.pretrain import check_dataset
-
-        check_dataset(preset, ds)
-        run = create_run_dir(
-            runs_root(runs_dir), preset, "pretrain", seed=preset.seed, device=str(dev), argv=argv,
-            extra={"dataset": {"name": preset.env.dataset, "sha256": ds.manifest.get("data_sha256")}},
-        )  # fmt: skip
-        try:
-            job = PretrainRun(preset, ds, run, device=dev, seed=preset.seed)
-        except BaseException:
-            shutil.rmtree(run, ignore_errors=True)  # nothing was trained: leave nothing behind
-            raise
-    if on_start is not None:
-        on_start(run, job)
-    summary = job.run_until(total, hooks)
+            check_dataset(preset, ds)
+            dataset = {"name": preset.env.dataset, "path": str(ds_path),
+                       "sha256": ds.manifest.get("data_sha256")}  # fmt: skip
+            run = create_run_dir(
+                runs_root(runs_dir), preset, "pretrain", seed=preset.seed, device=str(dev),
+                argv=argv, extra={"dataset": dataset},
+            )  # fmt: skip
+            try:
+                stack.enter_context(dir_lock(run, "skimo pretrain"))
+                job = PretrainRun(preset, ds, run, device=dev, seed=preset.seed)
+            except BaseException:
+                shutil.rmtree(run, ignore_errors=True)  # nothing was trained: leave nothing behind
+                raise
+        if on_start is not None:
+            on_start(run, job)
+        summary = job.run_until(preset.pretrain.steps, hooks)
     summary["run"] = str(run)
     summary["preset"] = preset.name
     summary["device"] = str(dev)
     summary["mcap"] = sorted(str(p) for p in (run / "logs").glob("*.mcap"))
     png = run / "plots" / "real_vs_imagined.png"
     summary["plot"] = str(png) if png.exists() else None
+    if resume is not None:
+        summary["resume_changes"] = {k: list(v) for k, v in changed.items()}
     return summary
+
+
+def _absolute(path: Path) -> Path:
+    """``path`` made absolute without resolving symbolic links (what the user named)."""
+    import os
+
+    return Path(os.path.abspath(Path(path).expanduser()))
+
+
+def _write_manifest(run: Path, manifest: dict[str, Any]) -> None:
+    from skimo_cli.fsutil import atomic_write_json
+    from skimo_cli.runlog.rundir import MANIFEST
+
+    atomic_write_json(run / MANIFEST, manifest)
+
+
+def _record_resume(
+    run: Path,
+    kind: str,
+    manifest: dict[str, Any],
+    preset: Any,
+    changed: dict[str, tuple[Any, Any]],
+    at_step: int,
+    argv: list[str] | None,
+    device: str,
+) -> None:
+    """Append this resume to the manifest's ``resumes``; write ``config.yaml`` if it changed."""
+    import datetime as dt
+    import sys
+
+    import yaml
+
+    from skimo_cli.fsutil import atomic_write_text
+    from skimo_cli.presets import preset_to_dict
+    from skimo_cli.runlog.rundir import CONFIG
+
+    if changed:  # the run's own preset from now on (the checkpoints follow at the next one)
+        atomic_write_text(run / CONFIG, yaml.safe_dump(preset_to_dict(preset), sort_keys=False))
+    total = preset.pretrain.steps if kind == "pretrain" else preset.rl.total_steps
+    manifest.setdefault("resumes", []).append(
+        {
+            "at_step": int(at_step),
+            "argv": list(sys.argv if argv is None else argv),
+            "total_steps": int(total),
+            "changed": {k: list(v) for k, v in changed.items()},
+            "device": device,
+            "started_at": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+        }
+    )
+    _write_manifest(run, manifest)
+
+
+def _resume_dataset(
+    run: Path, manifest: dict[str, Any], preset: Any, data_dir: str | None
+) -> tuple[Any, Path]:
+    """The dataset a pre-training run was started on, found again and checked by its sha256.
+
+    ``data_dir`` (where the data are now): a data root holding the dataset, or the dataset
+    folder itself; else the path the run recorded (runs made before it was recorded: the data
+    root). DataError if it is gone, CheckpointError if its sha256 is not the recorded one.
+    """
+    from skimo_cli.data.formats import load_dataset, resolve_dataset_path
+    from skimo_cli.errors import CheckpointError, DataError
+
+    rec = manifest.get("dataset") or {}
+    name = str(rec.get("name") or preset.env.dataset)
+    want = rec.get("sha256")
+    sha = f" (sha256 {want[:12]}…)" if want else ""
+    fix = "pass --data-dir with the data root (or dataset folder) that holds it now"
+    if data_dir is not None:
+        d = Path(data_dir).expanduser()
+        where = d if (d / "manifest.json").is_file() and (d / "dataset.npz").is_file() else d / name
+        if not where.exists():
+            raise DataError(f"--data-dir {d}: no dataset '{name}' there{sha}; {fix}")
+    elif rec.get("path"):
+        where = Path(rec["path"])
+        if not where.exists():
+            raise DataError(
+                f"the dataset {run} was pre-trained on is gone from {where}{sha}; {fix}"
+            )
+    else:  # a run made before the dataset path was recorded
+        where = resolve_dataset_path(name, None)
+    ds = load_dataset(where)  # checks its arrays against its own manifest's sha256
+    got = ds.manifest.get("data_sha256")
+    if want and got and got != want:
+        raise CheckpointError(
+            f"{where}: dataset sha256 {got[:12]}…, but {run} was pre-trained on {want[:12]}… "
+            f"(was it regenerated?); {fix.replace('holds it', 'holds the original')}, "
+            "or start a new run"
+        )
+    return ds, _absolute(where)
 
 
 # ----------------------------------------------------------------------------- train / eval
@@ -341,32 +434,110 @@ def _train_one(
     hooks: Any = None,
     on_start: Callable[[Path, Any], None] | None = None,
 ) -> dict[str, Any]:
-    """One downstream run (one seed) in a new run directory."""
+    """One downstream run (one seed) in a new run directory.
+
+    The run records the pre-trained checkpoint by absolute path and sha256 and keeps its own
+    copy in ``<run>/pretrained/`` (a hard link where the file system allows), so that
+    ``--resume`` finds it after either directory moved.
+    """
+    import contextlib
     import shutil
 
     from skimo_cli.engine.device import resolve_device
     from skimo_cli.engine.loops.downstream import TrainRun
+    from skimo_cli.fsutil import sha256_file
     from skimo_cli.paths import runs_root
     from skimo_cli.presets import preset_from_dict
+    from skimo_cli.runlog.lock import dir_lock
     from skimo_cli.runlog.rundir import create_run_dir
 
     preset = preset_from_dict({**preset_dict, "seed": seed})
     dev = resolve_device(device)
-    payload = load_pretrained(Path(pretrained_path), preset)
+    payload = load_pretrained(_absolute(Path(pretrained_path)), preset)
+    source = Path(payload["path"])
+    record = {"path": str(source), "sha256": sha256_file(source),
+              "copy": f"{PRETRAINED_COPY}/{source.name}"}  # fmt: skip
     run = create_run_dir(
         runs_root(runs_dir), preset, f"train-seed{seed}", seed=seed, device=str(dev), argv=argv,
-        extra={"pretrained": payload["path"]},
+        extra={"pretrained": str(source), "pretrained_checkpoint": record},
     )  # fmt: skip
-    try:
-        job = TrainRun(preset, payload, run, device=dev, seed=seed)
-    except BaseException:
-        shutil.rmtree(run, ignore_errors=True)
-        raise
-    if on_start is not None:
-        on_start(run, job)
-    summary = job.run_until(preset.rl.total_steps, hooks)
+    with contextlib.ExitStack() as stack:
+        try:
+            stack.enter_context(dir_lock(run, "skimo train"))
+            _copy_file(source, run / record["copy"])
+            job = TrainRun(preset, payload, run, device=dev, seed=seed)
+        except BaseException:
+            shutil.rmtree(run, ignore_errors=True)
+            raise
+        if on_start is not None:
+            on_start(run, job)
+        summary = job.run_until(preset.rl.total_steps, hooks)
     summary.update(run=str(run), seed=seed, preset=preset.name)
     return summary
+
+
+PRETRAINED_COPY = "pretrained"  # <train run>/pretrained/<checkpoint name>: the run's own copy
+
+
+def _copy_file(source: Path, target: Path) -> None:
+    """``target`` becomes a copy of ``source`` (a hard link if possible), never half-written."""
+    import os
+    import shutil
+
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".tmp-{target.name}.{os.getpid()}")
+    try:
+        try:
+            os.link(source, tmp)  # checkpoints are replaced, never rewritten: sharing is safe
+        except OSError:
+            shutil.copyfile(source, tmp)
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _pretrained_for_resume(
+    run: Path, manifest: dict[str, Any], preset: Any, given: str | None
+) -> dict[str, Any]:
+    """The pre-trained checkpoint a train run started from, found again and checked.
+
+    Tried in order: ``given`` (``--pretrained`` on resume, for a run whose copy is gone), the
+    run's own copy, the recorded absolute path; each must have the recorded sha256. Runs made
+    before the sha256 was recorded fall back to their recorded (maybe relative) path.
+    """
+    from skimo_cli.engine.checkpoint import resolve_checkpoint
+    from skimo_cli.errors import CheckpointError
+    from skimo_cli.fsutil import sha256_file
+
+    rec = manifest.get("pretrained_checkpoint") or {}
+    want = rec.get("sha256")
+    if given is not None:
+        candidates = [Path(given).expanduser()]
+    else:
+        candidates = [run / rec["copy"]] if rec.get("copy") else []
+        recorded = rec.get("path") or manifest.get("pretrained")
+        if recorded:
+            candidates.append(Path(recorded))
+    tried: list[str] = []
+    for cand in candidates:
+        try:
+            file = resolve_checkpoint(cand)
+        except CheckpointError:
+            tried.append(f"{cand} is missing")
+            continue
+        if want and sha256_file(file) != want:
+            tried.append(f"{file} has another sha256")
+            continue
+        return load_pretrained(file, preset)
+    sha = f" (sha256 {want[:12]}…)" if want else ""
+    why = "; ".join(tried) if tried else "the manifest records none"
+    raise CheckpointError(
+        f"the pre-trained checkpoint {run} started from is not found ({why}); pass "
+        f"--pretrained PATH to a copy of {Path(rec.get('path') or manifest.get('pretrained') or '?').name}{sha}"
+    )
 
 
 def _train_worker(args: tuple) -> dict[str, Any]:
@@ -399,13 +570,8 @@ def train(
     Without ``pretrained`` the newest finished pre-training run of the preset is used.
     ``seeds=K`` trains seeds 0..K-1 (``jobs`` processes at a time) and summarises over them.
     """
-    import yaml
-
     from skimo_cli.engine.device import resolve_device
     from skimo_cli.envs.factory import require_env
-    from skimo_cli.errors import CheckpointError
-    from skimo_cli.presets import preset_from_dict
-    from skimo_cli.runlog.rundir import CONFIG, read_manifest
 
     if steps is not None and steps <= 0:
         raise UsageError(f"--steps must be positive (got {steps})")
@@ -417,31 +583,18 @@ def train(
         raise UsageError(f"--jobs must be positive (got {jobs})")
     resolve_device(device)  # fail early on a bad --device
     if resume is not None:
-        from skimo_cli.engine.loops.downstream import TrainRun
-
-        run = Path(resume).expanduser()
-        if not (run / CONFIG).is_file():
-            raise CheckpointError(f"{run} is not a run directory (no {CONFIG})")
-        preset = preset_from_dict(
-            yaml.safe_load((run / CONFIG).read_text(encoding="utf-8")), source=str(run / CONFIG)
-        )
-        require_env(preset, "skimo train")  # an optional simulator (CALVIN): fail at once
-        manifest = read_manifest(run)
-        payload = load_pretrained(Path(manifest["pretrained"]), preset)
-        dev = resolve_device(device)
-        job = TrainRun(preset, payload, run, device=dev, seed=preset.seed, resume=True)
-        if on_start is not None:
-            on_start(run, job)
-        summary = job.run_until(steps or preset.rl.total_steps, hooks)
-        summary.update(run=str(run), seed=preset.seed, preset=preset.name)
-        return {"runs": [summary], "preset": preset.name, "pretrained": manifest["pretrained"]}
+        return _train_resume(
+            Path(resume).expanduser(), presets=presets, sets=sets, pretrained=pretrained,
+            seeds=seeds, seed=seed, jobs=jobs, steps=steps, device=device, runs_dir=runs_dir,
+            argv=argv, hooks=hooks, on_start=on_start,
+        )  # fmt: skip
 
     extra = list(sets)
     if steps is not None:
         extra.append(f"rl.total_steps={steps}")
     preset = _resolve_preset(presets, extra)
     require_env(preset, "skimo train")  # an optional simulator (CALVIN): fail at once
-    pre = Path(pretrained).expanduser() if pretrained else find_pretrained(preset.name, runs_dir)
+    pre = _absolute(Path(pretrained)) if pretrained else find_pretrained(preset.name, runs_dir)
     payload = load_pretrained(pre, preset)  # validate once, before any run starts
     if on_pretrained is not None:
         on_pretrained(Path(payload["path"]))
@@ -480,6 +633,70 @@ def train(
     return out
 
 
+def _train_resume(
+    run: Path,
+    *,
+    presets: list[str],
+    sets: list[str],
+    pretrained: str | None,
+    seeds: int | None,
+    seed: int | None,
+    jobs: int,
+    steps: int | None,
+    device: str,
+    runs_dir: str | None,
+    argv: list[str] | None,
+    hooks: Any,
+    on_start: Callable[[Path, Any], None] | None,
+) -> dict[str, Any]:
+    """``skimo train --resume RUN``: continue one run exactly, under its lock."""
+    import yaml
+
+    from skimo_cli.engine.device import resolve_device
+    from skimo_cli.engine.loops.downstream import TrainRun
+    from skimo_cli.envs.factory import require_env
+    from skimo_cli.errors import CheckpointError
+    from skimo_cli.presets import preset_from_dict
+    from skimo_cli.runlog.lock import dir_lock
+    from skimo_cli.runlog.resume import resume_preset
+    from skimo_cli.runlog.rundir import CONFIG, read_manifest
+
+    if not (run / CONFIG).is_file():
+        raise CheckpointError(f"{run} is not a run directory (no {CONFIG})")
+    for flag, value in (("--seeds", seeds), ("--runs-dir", runs_dir)):
+        if value is not None:
+            raise UsageError(
+                f"{flag} has no effect with --resume (it continues the one run {run}); drop it"
+            )
+    if jobs != 1:
+        raise UsageError(
+            f"--jobs has no effect with --resume (it continues the one run {run}); drop it"
+        )
+    with dir_lock(run, "skimo train"):
+        own = preset_from_dict(
+            yaml.safe_load((run / CONFIG).read_text(encoding="utf-8")), source=str(run / CONFIG)
+        )
+        if seed is not None and seed != own.seed:
+            raise CheckpointError(
+                f"--seed {seed} differs from the run's seed {own.seed}; drop --seed to resume"
+            )
+        preset, changed = resume_preset(
+            own, "train", run=run, presets=presets, sets=sets, steps=steps
+        )
+        require_env(preset, "skimo train")  # an optional simulator (CALVIN): fail at once
+        manifest = read_manifest(run)
+        payload = _pretrained_for_resume(run, manifest, preset, pretrained)
+        dev = resolve_device(device)
+        job = TrainRun(preset, payload, run, device=dev, seed=preset.seed, resume=True)
+        _record_resume(run, "train", manifest, preset, changed, job.env_step, argv, str(dev))
+        if on_start is not None:
+            on_start(run, job)
+        summary = job.run_until(preset.rl.total_steps, hooks)
+    summary.update(run=str(run), seed=preset.seed, preset=preset.name)
+    summary["resume_changes"] = {k: list(v) for k, v in changed.items()}
+    return {"runs": [summary], "preset": preset.name, "pretrained": payload["path"]}
+
+
 def _seeds_report(runs: list[Path]) -> dict[str, Any]:
     """Curves and final table over the seeds of one `train --seeds K` into <first run>-report."""
     from skimo_cli.errors import SkimoError
@@ -515,12 +732,26 @@ def evaluate(
     device: str = "auto",
     out_dir: str | None = None,
     on_episode: Callable[[dict[str, Any]], None] | None = None,
+    policy: str = "auto",
+    overlays: list[str] | None = None,
+    sets: list[str] | None = None,
+    data_dir: str | None = None,
 ) -> dict[str, Any]:
-    """Evaluate a downstream checkpoint (a ``train`` run directory or its .pt file).
+    """Evaluate a downstream checkpoint (a ``train`` run directory or its .pt file), or the
+    pre-trained skills of a ``pretrain`` run (``policy="prior"``).
 
-    Writes ``eval/<UTC time>/`` next to the checkpoint's run (or ``out_dir``): ``eval.json``
+    ``policy``: ``"agent"`` (a train run: CEM or the task policy, no exploration noise),
+    ``"prior"`` (skill diagnostics, issue 17: skills sampled from the pre-trained skill prior
+    and decoded by pi^L, no planning and no RL; on a pre-training run), ``"auto"`` (the one the
+    checkpoint holds). With ``"prior"``, ``overlays`` and ``sets`` change the run's preset before
+    evaluating (e.g. ``maze_near``: another goal), the report adds the goal distances, a Maze
+    coverage picture (``coverage.png``) and, when the run's dataset is found (``data_dir``),
+    the skill dynamics' one-skill latent errors (:mod:`skimo_cli.engine.diagnostics`).
+
+    Writes ``<UTC time>/`` under the run's ``eval/`` folder (or under ``out_dir``): ``eval.json``
     with per-episode results and, with ``render_offscreen``, one MP4 per episode and an MCAP
-    log with every step and camera frame.
+    log with every step and camera frame. A failed evaluation removes that folder again when it
+    holds nothing (unfinished videos are discarded).
     """
     import datetime as dt
 
@@ -544,101 +775,259 @@ def evaluate(
     if episodes is not None and episodes <= 0:
         raise UsageError(f"--episodes must be positive (got {episodes})")
     dev = resolve_device(device)
-    ckpt = load_checkpoint(Path(target), kind="train")
-    preset = preset_from_dict(ckpt["preset"], source=ckpt["path"])
+    ckpt = load_checkpoint(Path(target))
+    policy = _eval_policy(policy, ckpt, bool(overlays or sets))
+    if policy == "prior":
+        preset = _prior_eval_preset(ckpt, overlays or [], sets or [])
+    else:
+        preset = preset_from_dict(ckpt["preset"], source=ckpt["path"])
     require_env(preset, "skimo eval")  # an optional simulator (CALVIN): fail before building
     if render_offscreen and preset.env.kind != "calvin":  # PyBullet renders on the CPU, no GL
         from skimo_cli.envs.gl import require_offscreen_gl
 
         require_offscreen_gl()
-    shell = {
-        "kind": "pretrain",
-        "path": ckpt["path"],
-        "preset": ckpt["preset"],
-        "state": {"model": ckpt["state"]["model"]},
-    }
-    learner = RLLearner.from_pretrained(shell, preset, dev)
-    learner.load_state_dict(ckpt["state"])
+    if policy == "prior":  # the pre-trained prior as the task policy, acting without CEM
+        learner = RLLearner.from_pretrained(ckpt, preset, dev)
+    else:
+        shell = {
+            "kind": "pretrain",
+            "path": ckpt["path"],
+            "preset": ckpt["preset"],
+            "state": {"model": ckpt["state"]["model"]},
+        }
+        learner = RLLearner.from_pretrained(shell, preset, dev)
+        learner.load_state_dict(ckpt["state"])
     agent = SkiMoAgent(learner.model, learner.policy, preset, dev)
     n = episodes or preset.eval.episodes
     s = preset.seed + 20_000 if seed is None else seed
     run_dir = Path(ckpt["path"]).parent.parent
     stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
-    out = Path(out_dir) if out_dir else run_dir / "eval" / stamp
-    out.mkdir(parents=True, exist_ok=True)
-    size = preset.eval.render_size
-    env = make_env(preset, render_mode="rgb_array" if render_offscreen else None, render_size=size)
-    videos: list[str] = []
-    mcap = None
+    out, made = _new_eval_dir(Path(out_dir).expanduser() if out_dir else run_dir / "eval", stamp)
     writer: dict[str, Any] = {"video": None, "episode": -1}
-    if render_offscreen:
-        import yaml
-
-        from skimo_cli.runlog.mcap_log import McapLog
-        from skimo_cli.runlog.rundir import CONFIG
-
-        mcap = McapLog(
-            out / "eval.mcap",
-            manifest={"command": "eval", "checkpoint": ckpt["path"], "seed": s, "episodes": n},
-            config_yaml=yaml.safe_dump(ckpt["preset"], sort_keys=False)
-            if not (run_dir / CONFIG).exists()
-            else (run_dir / CONFIG).read_text(encoding="utf-8"),
+    try:
+        size = preset.eval.render_size
+        env = make_env(
+            preset, render_mode="rgb_array" if render_offscreen else None, render_size=size
         )
-    counter = {"t": 0}
-    spec = env_spec(preset)
+        videos: list[str] = []
+        mcap = None
+        if render_offscreen:
+            import yaml
 
-    def on_step(ep: int, t: int, obs, action, reward: float, done: bool, skill) -> None:
-        if mcap is None:
-            return
-        if writer["episode"] != ep:
+            from skimo_cli.runlog.mcap_log import McapLog
+            from skimo_cli.runlog.rundir import CONFIG
+
+            mcap = McapLog(
+                out / "eval.mcap",
+                manifest={"command": "eval", "checkpoint": ckpt["path"], "seed": s, "episodes": n},
+                config_yaml=yaml.safe_dump(ckpt["preset"], sort_keys=False)
+                if not (run_dir / CONFIG).exists()
+                else (run_dir / CONFIG).read_text(encoding="utf-8"),
+            )
+        counter = {"t": 0}
+        spec = env_spec(preset)
+
+        positions: dict[int, list[Any]] = {}  # Maze: the episodes' paths (coverage picture)
+        maze = preset.env.kind == "maze"
+
+        def on_step(ep: int, t: int, obs, action, reward: float, done: bool, skill) -> None:
+            if maze:
+                positions.setdefault(ep, []).append(obs[:2].copy())
+            if mcap is None:
+                return
+            if writer["episode"] != ep:
+                if writer["video"] is not None:
+                    videos.append(str(writer["video"].close()))
+                writer["video"] = VideoWriter(out / f"episode_{ep:03d}.mp4", preset.eval.video_fps)
+                writer["episode"] = ep
+            frame = env.render()
+            writer["video"].add(frame)
+            ts = counter["t"] * spec.log_ns_per_step  # env time: Foxglove plays in real time
+            counter["t"] += 1
+            mcap.log("/eval/step", {"step": counter["t"], "episode": ep, "t": t, "state": obs, "action": action,
+                                    "reward": reward, "skill": skill, "done": done}, log_time_ns=ts)  # fmt: skip
+            mcap.log("/eval/camera", compressed_image(frame, ts), log_time_ns=ts,
+                     schema_name="foxglove.CompressedImage", schema=COMPRESSED_IMAGE_SCHEMA)  # fmt: skip
+
+        gen = torch.Generator(device="cpu").manual_seed(s)
+        try:
+            results = run_episodes(
+                agent,
+                env,
+                preset,
+                n,
+                seed=s,
+                generator=gen,
+                schedule_step=int(ckpt["loop"]["schedule_step"]) if policy == "agent" else 0,
+                on_step=on_step,
+                sample_skills=policy == "prior",
+            )
             if writer["video"] is not None:
                 videos.append(str(writer["video"].close()))
-            writer["video"] = VideoWriter(out / f"episode_{ep:03d}.mp4", preset.eval.video_fps)
-            writer["episode"] = ep
-        frame = env.render()
-        writer["video"].add(frame)
-        ts = counter["t"] * spec.log_ns_per_step  # env time: Foxglove plays in real time
-        counter["t"] += 1
-        mcap.log("/eval/step", {"step": counter["t"], "episode": ep, "t": t, "state": obs, "action": action,
-                                "reward": reward, "skill": skill, "done": done}, log_time_ns=ts)  # fmt: skip
-        mcap.log("/eval/camera", compressed_image(frame, ts), log_time_ns=ts,
-                 schema_name="foxglove.CompressedImage", schema=COMPRESSED_IMAGE_SCHEMA)  # fmt: skip
+        finally:
+            if mcap is not None:
+                mcap.close()
+            env.close()
+        for r in results:
+            if on_episode is not None:
+                on_episode(r)
+        report = {
+            "checkpoint": ckpt["path"],
+            "preset": preset.name,
+            "policy": policy,
+            ("env_step" if policy == "agent" else "pretrain_step"): int(ckpt["step"]),
+            "seed": s,
+            "metric": spec.score_name,
+            **summarize(results, spec.score_name),
+            "per_episode": results,
+            "out_dir": str(out),
+            "videos": videos,
+            "mcap": str(out / "eval.mcap") if mcap is not None else None,
+        }
+        if policy == "prior":
+            paths = [positions[k] for k in sorted(positions)]
+            report.update(_prior_diagnostics(ckpt, preset, learner.model, results, paths, out, s, data_dir))  # fmt: skip
+        atomic_write_json(out / "eval.json", report)
+    except BaseException as e:
+        _discard_failed_eval(out, made, writer["video"])
+        if isinstance(e, OSError) and e.filename is None:  # a failed write names no file
+            from skimo_cli.fsutil import named_os_error
 
-    gen = torch.Generator(device="cpu").manual_seed(s)
-    try:
-        results = run_episodes(
-            agent,
-            env,
-            preset,
-            n,
-            seed=s,
-            generator=gen,
-            schedule_step=int(ckpt["loop"]["schedule_step"]),
-            on_step=on_step,
-        )
-        if writer["video"] is not None:
-            videos.append(str(writer["video"].close()))
-    finally:
-        if mcap is not None:
-            mcap.close()
-        env.close()
-    for r in results:
-        if on_episode is not None:
-            on_episode(r)
-    report = {
-        "checkpoint": ckpt["path"],
-        "preset": preset.name,
-        "env_step": int(ckpt["step"]),
-        "seed": s,
-        "metric": spec.score_name,
-        **summarize(results, spec.score_name),
-        "per_episode": results,
-        "out_dir": str(out),
-        "videos": videos,
-        "mcap": str(out / "eval.mcap") if mcap is not None else None,
-    }
-    atomic_write_json(out / "eval.json", report)
+            raise named_os_error(e, out) from e
+        raise
     return report
+
+
+def _eval_policy(policy: str, ckpt: dict[str, Any], changes_preset: bool) -> str:
+    """Which policy ``skimo eval`` runs on ``ckpt`` (see :func:`evaluate`); bad pairs refused."""
+    kind = ckpt.get("kind")
+    if policy not in ("auto", "agent", "prior"):
+        raise UsageError(f"--policy must be auto, agent or prior (got '{policy}')")
+    if policy == "auto":
+        policy = "prior" if kind == "pretrain" else "agent"
+    if policy == "agent" and kind != "train":
+        raise UsageError(
+            f"{ckpt['path']} is a pre-training checkpoint: it has no trained agent; use "
+            "--policy prior to run its skill prior, or give a `skimo train` run"
+        )
+    if policy == "prior" and kind != "pretrain":
+        raise UsageError(
+            f"--policy prior runs a pre-training checkpoint, and {ckpt['path']} is a '{kind}' "
+            "one; give the pre-training run it started from (its manifest names it)"
+        )
+    if changes_preset and policy != "prior":
+        raise UsageError(
+            "--preset/--set apply to --policy prior only (a trained agent is evaluated on the "
+            "task it was trained for)"
+        )
+    return policy
+
+
+def _prior_eval_preset(ckpt: dict[str, Any], overlays: list[str], sets: list[str]) -> Any:
+    """The pre-training run's preset with ``overlays`` and ``sets`` on top, acting without CEM."""
+    from skimo_cli.presets import preset_from_dict
+    from skimo_cli.presets.loader import apply_overlays
+
+    data = apply_overlays(dict(ckpt["preset"]), overlays, [*sets, "rl.use_cem=false"])
+    return preset_from_dict(data, source=ckpt["path"])
+
+
+def _prior_diagnostics(
+    ckpt: dict[str, Any],
+    preset: Any,
+    model: Any,
+    results: list[dict[str, Any]],
+    positions: list[list[Any]],
+    out: Path,
+    seed: int,
+    data_dir: str | None,
+) -> dict[str, Any]:
+    """Goal, coverage picture (Maze: ``positions``, each episode's path) and the skill dynamics'
+    latent errors for ``skimo eval --policy prior``."""
+    import numpy as np
+    import torch
+
+    from skimo_cli.data.formats import load_dataset
+    from skimo_cli.engine.diagnostics import skill_latent_errors
+    from skimo_cli.engine.replay import WindowSampler, split_indices
+    from skimo_cli.envs.factory import make_env
+
+    extra: dict[str, Any] = {}
+    if preset.env.kind == "maze":
+        extra["goal"] = list(preset.env.goal) if preset.env.goal is not None else None
+        if positions:
+            from skimo_cli.envs.maze import GOAL_POS, START_POS
+            from skimo_cli.sweep.report import maze_coverage_png
+
+            goal = preset.env.goal or GOAL_POS
+            start = preset.env.start or START_POS
+            wins = sum(bool(r["success"]) for r in results)
+            title = f"skill prior, {len(results)} episodes, {wins} reached the goal"
+            paths = [np.asarray(p) for p in positions]
+            maze_coverage_png(out / "coverage.png", [(title, paths, goal, start)],
+                              "pre-trained skill prior + decoder: early episodes light (goal: red circle)")  # fmt: skip
+            extra["coverage_png"] = str(out / "coverage.png")
+    try:
+        ds = load_dataset(preset.env.dataset, data_dir)
+    except SkimoError as e:
+        extra["latent_error"] = {"skipped": f"dataset not found ({e.message})"}
+        return extra
+    if ckpt.get("dataset_sha256") and ds.manifest.get("data_sha256") != ckpt["dataset_sha256"]:
+        extra["latent_error"] = {"skipped": "the dataset found is not the one pre-trained on"}
+        return extra
+    _, val_idx = split_indices(ds.num_trajectories, preset.pretrain.val_fraction)
+    idx = val_idx if len(val_idx) else np.arange(ds.num_trajectories)
+    windows = WindowSampler(ds, idx, preset.window_length, name="diagnostics").fixed(64, seed)
+    env = make_env(preset)
+    try:
+        model = model.cpu()
+        extra["latent_error"] = skill_latent_errors(
+            model,
+            env,
+            {k: torch.from_numpy(v) for k, v in windows.items()},
+            rho=preset.pretrain.rho,
+            seed=seed,
+            generator=torch.Generator(device="cpu").manual_seed(seed),
+        )
+    finally:
+        env.close()
+    return extra
+
+
+def _new_eval_dir(base: Path, stamp: str) -> tuple[Path, list[Path]]:
+    """A fresh ``base/<stamp>`` (``<stamp>-2``... when taken); returns it and the folders made."""
+    made: list[Path] = []
+    try:
+        for parent in reversed([base, *base.parents]):
+            if not parent.exists():
+                parent.mkdir()
+                made.append(parent)
+        for n in range(1, 1000):
+            out = base / (stamp if n == 1 else f"{stamp}-{n}")
+            try:
+                out.mkdir()
+            except FileExistsError:
+                continue
+            return out, [*made, out]
+        raise FileExistsError(errno.EEXIST, "no free evaluation folder name", str(base / stamp))
+    except BaseException:
+        _discard_failed_eval(None, made, None)
+        raise
+
+
+def _discard_failed_eval(out: Path | None, made: list[Path], video: Any) -> None:
+    """After a failed evaluation: drop an unfinished video, then every folder it made if empty."""
+    import contextlib
+
+    if video is not None:
+        video.abort()
+    if out is not None and out.is_dir():  # a folder this evaluation made: its temporaries
+        for tmp in out.glob(".tmp-*"):
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+    for folder in reversed(made):  # innermost first; rmdir refuses a folder that holds files
+        with contextlib.suppress(OSError):
+            folder.rmdir()
 
 
 def logs_check(run: str) -> dict[str, Any]:

@@ -109,6 +109,43 @@ def test_same_seed_same_run_and_resume(tmp_path, pretrained):
     assert all(torch.equal(wa[k], wc[k]) for k in wa)
 
 
+def test_interrupted_train_resumes_its_log_at_the_checkpoint(tmp_path, pretrained):
+    """Stopped inside the episode after the checkpoint at step 200: the resumed run's log
+    starts there, every env step is logged once, and no MCAP file is left without messages
+    (rotation every 200 steps of a 400-step run used to leave an empty third file)."""
+    from skimo_cli import api
+    from skimo_cli.engine.loops.downstream import TrainHooks
+    from skimo_cli.runlog.mcap_log import read_messages
+
+    class Crash(Exception):
+        pass
+
+    def on_episode(record):
+        if record["episode"] == 3:  # steps 200-299 are in the log, the checkpoint is at 200
+            raise Crash
+
+    sets = [a for a in [*TINY[4:], *RL_TINY, "--set", "rl.log_rotate_steps=200"] if a != "--set"]
+    with pytest.raises(Crash):
+        api.train(presets=["maze", "debug"], sets=sets, pretrained=pretrained,
+                  runs_dir=str(tmp_path / "runs"), hooks=TrainHooks(on_episode=on_episode))  # fmt: skip
+    (run,) = [p.parent for p in (tmp_path / "runs").rglob("manifest.json")]
+
+    def steps():
+        return [m["step"] for f in sorted((run / "logs").glob("train-*.mcap"))
+                for t, _s, m, _ in read_messages(f) if t == "/train/step"]  # fmt: skip
+
+    assert load_checkpoint(run)["step"] == 200 and steps() == list(range(300))
+    res = runner.invoke(app, ["train", "--resume", str(run), "--steps", "400", "--json"])
+    assert res.exit_code == 0, res.output
+    assert steps() == list(range(400))
+    checked = runner.invoke(app, ["logs", "check", str(run), "--json"])
+    assert checked.exit_code == 0, checked.output
+    files = json.loads(checked.stdout)["files"]
+    assert [f["path"].rsplit("/", 1)[-1] for f in files] == ["train-000.mcap", "train-001.mcap"]
+    assert all(f["messages"] > 0 for f in files)
+    assert sum(f["topics"]["/train/paths"] for f in files) == 4
+
+
 def test_bad_inputs(tmp_path, pretrained):
     res = runner.invoke(app, ["train", "--preset", "maze", "--runs-dir", str(tmp_path / "empty")])
     assert res.exit_code == 6 and "skimo pretrain --preset maze" in res.stderr
@@ -123,8 +160,10 @@ def test_bad_inputs(tmp_path, pretrained):
     bad.write_bytes(b"not a checkpoint")
     res = runner.invoke(app, ["train", "--preset", "maze", "--pretrained", str(bad)])
     assert res.exit_code == 6 and "unreadable checkpoint" in res.stderr
-    res = runner.invoke(app, ["eval", pretrained])
-    assert res.exit_code == 6 and "'train' checkpoint is needed" in res.stderr
+    res = runner.invoke(app, ["eval", pretrained, "--policy", "agent"])
+    assert res.exit_code == 2 and "no trained agent" in res.stderr
+    res = runner.invoke(app, ["eval", pretrained, "--policy", "best"])
+    assert res.exit_code == 2 and "--policy must be" in res.stderr
     res = runner.invoke(app, ["train", "--preset", "maze", "--seeds", "2", "--seed", "1"])
     assert res.exit_code == 2 and "exclusive" in res.stderr
 
@@ -156,3 +195,42 @@ def test_seeds_in_parallel_processes(tmp_path, pretrained):
     assert out["seeds"] == [0, 1] and [r["seed"] for r in out["runs"]] == [0, 1]
     assert len({r["run"] for r in out["runs"]}) == 2 and all(r["finished"] for r in out["runs"])
     assert "score_recent" in out
+
+
+def test_eval_prior_on_a_pretraining_run(tmp_path, pretrained):
+    """`skimo eval PRETRAIN_RUN --policy prior`: the skill prior + decoder on the preset's goal,
+    goal distances, coverage picture, latent errors; a train run still evaluates its agent."""
+    from pathlib import Path
+
+    data = Path(pretrained).parents[2] / "data"
+    args = ["eval", pretrained, "--policy", "prior", "--episodes", "2", "--preset", "maze_near",
+            "--data-dir", str(data), "--out", str(tmp_path / "ev"), "--json"]  # fmt: skip
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    rep = json.loads(res.stdout)
+    assert rep["policy"] == "prior" and rep["goal"] == [16.0, 24.0] and rep["episodes"] == 2
+    for ep in rep["per_episode"]:
+        assert 0 <= ep["distance_min"] <= ep["distance_final"]
+        assert ep["success"] == (ep["distance_min"] <= 2.0)
+    assert rep["distance_min_mean"] <= rep["distance_final_mean"]
+    lat = rep["latent_error"]
+    for key in ("offline_posterior", "env_posterior", "env_prior", "env_prior_rho_sum"):
+        assert np.isfinite(lat[key]) and lat[key] >= 0, key
+    assert lat["windows"] > 0 and lat["pos_error_vs_data"] >= 0
+    assert Path(rep["coverage_png"]).is_file()
+    # seeded: the same episodes again (prior samples from the evaluation seed)
+    again = json.loads(runner.invoke(app, args).stdout)
+    assert again["per_episode"] == rep["per_episode"]
+    # auto = prior on a pre-training run; without the data the latent errors say why not
+    res = runner.invoke(app, ["eval", pretrained, "-n", "1", "--data-dir", str(tmp_path / "none"), "--json"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    rep = json.loads(res.stdout)
+    assert rep["policy"] == "prior" and "skipped" in rep["latent_error"]
+    # a train run evaluates its agent; prior-only options are refused there
+    r = json.loads(_train(tmp_path, pretrained, "--steps", "100").stdout)["runs"][0]
+    res = runner.invoke(app, ["eval", r["run"], "-n", "1", "--json"])
+    assert res.exit_code == 0 and json.loads(res.stdout)["policy"] == "agent"
+    res = runner.invoke(app, ["eval", r["run"], "--policy", "prior"])
+    assert res.exit_code == 2 and "pre-training run it started from" in res.stderr
+    res = runner.invoke(app, ["eval", r["run"], "--preset", "maze_near"])
+    assert res.exit_code == 2 and "--policy prior only" in res.stderr

@@ -189,7 +189,18 @@ def merged_dict(
             f"'{name}' is an overlay; give a base preset first, e.g. --preset maze --preset {name}"
         )
     data.pop("per_preset", None)
-    base_name = str(data.get("name", base_path.stem))
+    data.setdefault("name", base_path.stem)
+    return apply_overlays(data, overlays, sets)
+
+
+def apply_overlays(
+    data: dict[str, Any],
+    overlays: list[str] | tuple[str, ...] = (),
+    sets: list[str] | tuple[str, ...] = (),
+) -> dict[str, Any]:
+    """``overlays`` (names or files) then ``--set`` overrides on a preset dict ``data`` (a base
+    preset file's content, or a resolved preset such as a run's ``config.yaml``)."""
+    base_name = str(data.get("name"))
     applied: list[str] = list(data.get("overlays", []) or [])
     for ov in overlays:
         ov_path = _resolve(ov)
@@ -215,6 +226,7 @@ def merged_dict(
         if base_name in per:
             data = _deep_merge(data, per[base_name] or {})
         applied.append(ov_path.stem)
+    data = copy.deepcopy(data)
     for expr in sets:
         parts, value = parse_set(expr)
         _apply_set(data, parts, value, expr)

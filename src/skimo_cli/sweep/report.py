@@ -28,6 +28,7 @@ import csv
 import io
 import json
 import math
+import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -470,8 +471,10 @@ def maze_coverage_png(
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_title(panel_title, fontsize=8)
-    fig.suptitle(title, fontsize=9)
-    _save(fig, path, top=1.0 - 0.06 / rows)
+    # wrapped to the figure's width (one panel is ~55 characters wide at this size)
+    lines = textwrap.wrap(title, width=55 * cols)
+    fig.suptitle("\n".join(lines), fontsize=9)
+    _save(fig, path, top=1.0 - 0.045 * len(lines) / rows)
 
 
 def _clean(v: Any) -> Any:

@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import base64
+import contextlib
 import io
 from collections.abc import Callable
 from pathlib import Path
@@ -42,24 +43,31 @@ def run_episodes(
     schedule_step: int,
     on_step: Callable[[int, int, np.ndarray, np.ndarray, float, bool, np.ndarray], None]
     | None = None,
+    sample_skills: bool = False,
 ) -> list[dict[str, Any]]:
     """Run ``episodes`` evaluation episodes (episode i reset with ``seed + i``).
 
     ``on_step(episode, t, obs, action, reward, done, skill)`` is called after every env step.
+    ``sample_skills``: skills are samples of the agent's policy, as in warm-up (``skimo eval
+    --policy prior``: the pre-trained skill prior's own samples), instead of the evaluation
+    choice (CEM without noise, or the policy's mode).
     Returns per-episode ``{"episode", "return", "score", "length", "success"}`` plus, for
-    tasks made of subtasks, ``subtask/<name>`` flags (:func:`subtask_flags`).
+    tasks made of subtasks, ``subtask/<name>`` flags (:func:`subtask_flags`), and for tasks
+    with a goal distance (Maze) ``distance_final`` and ``distance_min`` over the episode.
     """
     spec = env_spec(preset)
     big_h = preset.model.skill_horizon
     warm = preset.cem.warm_start
     results = []
     for i in range(episodes):
-        obs, _ = env.reset(seed=seed + i)
-        done, ret, t, prev_mean, info = False, 0.0, 0, None, {}
+        obs, info = env.reset(seed=seed + i)
+        done, ret, t, prev_mean = False, 0.0, 0, None
+        d_min = info.get("distance")
         while not done:
             z, prev_mean, _ = agent.choose_skill(
-                obs, env_step=preset.rl.warmup_steps, schedule_step=schedule_step,
-                prev_mean=prev_mean if warm else None, explore=False, generator=generator,
+                obs, env_step=0 if sample_skills else preset.rl.warmup_steps,
+                schedule_step=schedule_step, prev_mean=prev_mean if warm else None,
+                explore=sample_skills, generator=generator,
             )  # fmt: skip
             z_np = z.cpu().numpy()
             for _ in range(big_h):
@@ -67,6 +75,8 @@ def run_episodes(
                 obs, reward, terminated, truncated, info = env.step(action)
                 ret += float(reward)
                 done = bool(terminated or truncated)
+                if d_min is not None and "distance" in info:
+                    d_min = min(d_min, float(info["distance"]))
                 if on_step is not None:
                     on_step(i, t, obs, action, float(reward), done, z_np)
                 t += 1
@@ -80,6 +90,11 @@ def run_episodes(
                 "length": t,
                 "success": bool(info.get("success", False)),
                 **subtask_flags(info),
+                **(
+                    {"distance_final": float(info["distance"]), "distance_min": float(d_min)}
+                    if d_min is not None and "distance" in info
+                    else {}
+                ),
             }
         )
     return results
@@ -94,6 +109,11 @@ def summarize(results: list[dict[str, Any]], score_name: str) -> dict[str, Any]:
         "score_std": float(scores.std()),
         "return_mean": float(np.mean([r["return"] for r in results])),
         "length_mean": float(np.mean([r["length"] for r in results])),
+        **{
+            f"{key}_mean": float(np.mean([r[key] for r in results]))
+            for key in ("distance_final", "distance_min")
+            if results and all(key in r for r in results)
+        },
     }
 
 
@@ -150,3 +170,10 @@ class VideoWriter:
         self._writer.close()
         self.tmp.replace(self.path)
         return self.path
+
+    def abort(self) -> None:
+        """Stop writing and delete the unfinished file (after a failure; never raises)."""
+        with contextlib.suppress(Exception):
+            self._writer.close()
+        with contextlib.suppress(OSError):
+            self.tmp.unlink()
