@@ -11,6 +11,9 @@ import sys as _sys
 
 __version__ = "0.1.0.dev0"
 
+#: Environment variable carrying ``--threads`` into ``--jobs`` worker processes.
+JOB_THREADS_ENV = "SKIMO_JOB_THREADS"
+
 #: The OpenMP wait policy skimo selects when the user has not chosen one.
 DEFAULT_OMP_WAIT_POLICY = "PASSIVE"
 

@@ -541,9 +541,14 @@ def _pretrained_for_resume(
 
 
 def _train_worker(args: tuple) -> dict[str, Any]:
+    import os
+
     import torch
 
-    torch.set_num_threads(1)  # --jobs processes share the cores
+    from skimo_cli import JOB_THREADS_ENV
+
+    # --jobs processes share the cores: 1 thread each unless --threads said otherwise
+    torch.set_num_threads(int(os.environ.get(JOB_THREADS_ENV, "1")))
     preset_dict, pretrained, seed, device, runs_dir, argv = args
     return _train_one(preset_dict, pretrained, seed, device=device, runs_dir=runs_dir, argv=argv)
 

@@ -155,3 +155,27 @@ def loop_progress(label: str, con: Console) -> Progress:
         TextColumn("{task.fields[info]}"),
     ]
     return Progress(*columns, console=con, disable=not con.is_terminal)
+
+
+THREADS_HELP = (
+    "torch threads for this process (default: torch's, one per core; with --jobs: 1 per "
+    "process). Recorded in the run's manifest."
+)
+
+
+def set_threads(threads: int | None) -> None:
+    """``--threads N``: torch's intra-op threads here and in every ``--jobs`` worker."""
+    if threads is None:
+        return
+    if threads < 1:
+        from skimo_cli.errors import UsageError
+
+        raise UsageError(f"--threads must be at least 1 (got {threads})")
+    import os
+
+    import torch
+
+    from skimo_cli import JOB_THREADS_ENV
+
+    torch.set_num_threads(threads)
+    os.environ[JOB_THREADS_ENV] = str(threads)

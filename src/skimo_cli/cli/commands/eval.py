@@ -7,7 +7,7 @@ import typer
 from rich.table import Table
 
 from skimo_cli import api
-from skimo_cli.cli.common import guarded, out_console, print_json
+from skimo_cli.cli.common import THREADS_HELP, guarded, out_console, print_json, set_threads
 
 
 @guarded
@@ -55,9 +55,11 @@ def eval_(
         help="Folder for the results: they go to OUT/<UTC time>/ (default: the run's eval/).",
     ),
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
+    threads: int | None = typer.Option(None, "--threads", help=THREADS_HELP),
     json_: bool = typer.Option(False, "--json", help="Print the results as JSON."),
 ) -> None:
     """Evaluate a trained agent without exploration noise, or a pre-trained skill prior."""
+    set_threads(threads)
     report = api.evaluate(
         target,
         episodes=episodes,

@@ -11,12 +11,14 @@ from rich.table import Table
 
 from skimo_cli import api
 from skimo_cli.cli.common import (
+    THREADS_HELP,
     err_console,
     graceful_stop,
     guarded,
     loop_progress,
     out_console,
     print_json,
+    set_threads,
 )
 
 SHOWN = ("loss/total", "loss/recon", "loss/consistency", "loss/bc", "loss/prior_kl")
@@ -59,6 +61,7 @@ def pretrain(
         "recorded dataset; --steps and --set of log/validation/checkpoint cadence apply, other "
         "changes are refused.",
     ),
+    threads: int | None = typer.Option(None, "--threads", help=THREADS_HELP),
     json_: bool = typer.Option(False, "--json", help="Print the run summary as JSON."),
 ) -> None:
     """Pre-train SkiMo's skills and skill dynamics on the preset's offline dataset."""
@@ -86,6 +89,7 @@ def pretrain(
             )
             prog.console.print(f"[dim]step {step}: val {_short(metrics)}{extra}[/]")
 
+        set_threads(threads)
         summary = api.pretrain(
             presets=list(preset), sets=list(set_), steps=steps, seed=seed, device=device,
             data_dir=data_dir, runs_dir=runs_dir, resume=resume, argv=list(sys.argv),

@@ -11,12 +11,14 @@ from rich.table import Table
 
 from skimo_cli import api
 from skimo_cli.cli.common import (
+    THREADS_HELP,
     err_console,
     graceful_stop,
     guarded,
     loop_progress,
     out_console,
     print_json,
+    set_threads,
 )
 
 
@@ -56,6 +58,7 @@ def train(
         help="Continue the training run in this directory exactly; --steps and --set of "
         "eval/checkpoint cadence apply, other changes are refused.",
     ),
+    threads: int | None = typer.Option(None, "--threads", help=THREADS_HELP),
     json_: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """Learn the downstream task in skill space with the pre-trained skill dynamics model."""
@@ -95,6 +98,7 @@ def train(
             if con.is_terminal:
                 prog.console.print(f"[dim]step {step:,}: evaluation score {m['score']:.3f}[/]")
 
+        set_threads(threads)
         summary = api.train(
             presets=list(preset), sets=list(set_), pretrained=pretrained, seeds=seeds, seed=seed, jobs=jobs,
             steps=steps, device=device, runs_dir=runs_dir, resume=resume, argv=list(sys.argv),
