@@ -118,6 +118,13 @@ def data_fetch(
         raise UsageError(f"--source '{source}' is not one of: {', '.join(SOURCES)}")
     if from_file is not None and source is not None:
         raise UsageError("--from FILE and --source are exclusive: --from imports a local file")
+    from skimo_cli.data.sources import GENERATORS
+
+    if source == "generate" and env not in GENERATORS:
+        raise UsageError(
+            f"--source generate: '{env}' data cannot be generated here (generators: "
+            f"{', '.join(GENERATORS)}); use --source official (download) or --from PATH"
+        )
     if episodes is not None and episodes <= 0:
         raise UsageError(f"--episodes must be positive (got {episodes})")
     if jobs <= 0:
@@ -198,8 +205,7 @@ def pretrain(
     import yaml
 
     from skimo_cli.data.formats import load_dataset, resolve_dataset_path
-    from skimo_cli.engine.device import resolve_device
-    from skimo_cli.engine.loops.pretrain import PretrainRun
+    from skimo_cli.engine.device import check_device_name, resolve_device
     from skimo_cli.errors import CheckpointError
     from skimo_cli.paths import runs_root
     from skimo_cli.presets import preset_from_dict
@@ -211,18 +217,30 @@ def pretrain(
         raise UsageError(f"--steps must be positive (got {steps})")
     if seed is not None and seed < 0:
         raise UsageError(f"--seed must be >= 0 (got {seed})")
+    check_device_name(device)
+    if resume is None:  # bad presets and a missing dataset fail before torch loads
+        extra_sets = list(sets)
+        if seed is not None:
+            extra_sets.append(f"seed={seed}")
+        if steps is not None:
+            extra_sets.append(f"pretrain.steps={steps}")
+        preset = _resolve_preset(presets, extra_sets)
+        ds_path = _absolute(resolve_dataset_path(preset.env.dataset, data_dir))
+    else:
+        run = Path(resume).expanduser()
+        if not (run / CONFIG).is_file():
+            raise CheckpointError(
+                f"{run} is not a run directory (no {CONFIG}); give the folder `skimo pretrain` created"
+            )
+        if runs_dir is not None:
+            raise UsageError(
+                f"--runs-dir has no effect with --resume (the run stays in {run}); drop it"
+            )
     dev = resolve_device(device)
+    from skimo_cli.engine.loops.pretrain import PretrainRun
+
     with contextlib.ExitStack() as stack:
         if resume is not None:
-            run = Path(resume).expanduser()
-            if not (run / CONFIG).is_file():
-                raise CheckpointError(
-                    f"{run} is not a run directory (no {CONFIG}); give the folder `skimo pretrain` created"
-                )
-            if runs_dir is not None:
-                raise UsageError(
-                    f"--runs-dir has no effect with --resume (the run stays in {run}); drop it"
-                )
             stack.enter_context(dir_lock(run, "skimo pretrain"))
             own = preset_from_dict(
                 yaml.safe_load((run / CONFIG).read_text(encoding="utf-8")), source=str(run / CONFIG)
@@ -242,13 +260,6 @@ def pretrain(
                 manifest.setdefault("dataset", {})["path"] = str(ds_path)  # where it is now
                 _write_manifest(run, manifest)
         else:
-            extra_sets = list(sets)
-            if seed is not None:
-                extra_sets.append(f"seed={seed}")
-            if steps is not None:
-                extra_sets.append(f"pretrain.steps={steps}")
-            preset = _resolve_preset(presets, extra_sets)
-            ds_path = _absolute(resolve_dataset_path(preset.env.dataset, data_dir))
             ds = load_dataset(ds_path)  # fail before creating anything
             from skimo_cli.engine.loops.pretrain import check_dataset
 
@@ -370,13 +381,135 @@ def _resume_dataset(
     return ds, _absolute(where)
 
 
+def pretrain_import(
+    checkpoint: str,
+    *,
+    presets: list[str],
+    sets: list[str],
+    runs_dir: str | None = None,
+    argv: list[str] | None = None,
+) -> dict[str, Any]:
+    """Turn an official pre-trained checkpoint into a finished skimo pre-training run.
+
+    The file is read without running code from it (``engine.official_ckpt``), every network
+    tensor is mapped onto ours and checked against the preset, and only then is a run directory
+    created: ``manifest.json`` (source file, its sha256, step, what was not used),
+    ``config.yaml``, ``checkpoints/step_<N>.pt`` in skimo's format (fresh optimiser state) and a
+    finished ``summary.json``, so ``skimo train --pretrained RUN`` and ``skimo eval RUN --policy
+    prior`` take it like any pre-training run. Nothing is left behind on failure.
+    """
+    import datetime as _dt
+    import shutil
+
+    import numpy as np
+    import torch
+
+    from skimo_cli.engine.checkpoint import save_checkpoint
+    from skimo_cli.engine.learner import PretrainLearner
+    from skimo_cli.engine.loops.pretrain import SUMMARY_FILE
+    from skimo_cli.engine.official_ckpt import (
+        ORIGIN,
+        map_official_state,
+        read_official_checkpoint,
+    )
+    from skimo_cli.engine.replay import rng_state
+    from skimo_cli.engine.world_model import build_model
+    from skimo_cli.fsutil import atomic_write_json, sha256_file
+    from skimo_cli.paths import runs_root
+    from skimo_cli.presets import preset_to_dict
+    from skimo_cli.runlog.rundir import create_run_dir
+
+    preset = _resolve_preset(presets, sets)
+    source = _absolute(Path(checkpoint))
+    data = read_official_checkpoint(source)
+    model = build_model(preset)
+    report = map_official_state(data, model, preset, str(source))
+    digest = sha256_file(source)
+    learner = PretrainLearner(model, preset, "cpu")
+    # the official update counter: its step counts pre-training steps of train_iter updates
+    learner.num_updates = report.step * preset.pretrain.minibatches_per_step
+    imported = {
+        "source": str(source),
+        "sha256": digest,
+        "origin": ORIGIN,
+        "official_step": report.step,
+        "tensors": report.mapped,
+        "parameters": report.parameters,
+        "unused": report.unused,
+        "note": "optimiser states and observation normalisers are not imported; "
+        "the optimisers start fresh",
+    }
+    run = create_run_dir(
+        runs_root(runs_dir), preset, "pretrain-import", seed=preset.seed, device="cpu",
+        argv=argv, extra={"imported": imported},
+    )  # fmt: skip
+    try:
+        rng = np.random.default_rng(np.random.SeedSequence(preset.seed, spawn_key=(1,)))
+        gen = torch.Generator(device="cpu").manual_seed(preset.seed + 1)
+        ckpt = save_checkpoint(
+            run,
+            {
+                "kind": "pretrain",
+                "step": report.step,
+                "seed": preset.seed,
+                "preset": preset_to_dict(preset),
+                "dataset_sha256": "",
+                "state": learner.state_dict(),
+                "rng": {"numpy": rng_state(rng), "torch": gen.get_state()},
+                "accum": {"sums": {}, "count": 0},
+                "imported": imported,
+            },
+        )
+        summary = {
+            "kind": "pretrain",
+            "finished": True,
+            "imported": True,
+            "stopped_early": False,
+            "step": report.step,
+            "total_steps": report.step,
+            "updates": learner.num_updates,
+            "checkpoint": str(ckpt),
+            "train": {},
+            "val": {},
+            "seconds": 0.0,
+            "ended_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        }
+        atomic_write_json(run / SUMMARY_FILE, summary)
+    except BaseException:
+        shutil.rmtree(run, ignore_errors=True)  # no half-imported run
+        raise
+    return {**summary, "run": str(run), "preset": preset.name, "overlays": list(preset.overlays),
+            "source": str(source), "sha256": digest, "tensors": report.mapped,
+            "parameters": report.parameters, "unused": report.unused}  # fmt: skip
+
+
 # ----------------------------------------------------------------------------- train / eval
-def find_pretrained(preset_name: str, runs_dir: str | None) -> Path:
-    """The newest *finished* pre-training run of ``preset_name`` under the runs root."""
+def _as_schema_dict(data: dict[str, Any], source: str) -> dict[str, Any]:
+    """A recorded preset through today's schema (a field added since gets its default); the raw
+    dict when it no longer validates (the mismatch message then names the fields)."""
+    from skimo_cli.presets import preset_from_dict, preset_to_dict
+
+    try:
+        return preset_to_dict(preset_from_dict(data, source=source))
+    except SkimoError:
+        return data
+
+
+def find_pretrained(preset_name: str, runs_dir: str | None, preset: Any = None) -> Path:
+    """The newest *finished* pre-training run of ``preset_name`` under the runs root.
+
+    With ``preset`` (the downstream run's), the newest one whose recorded preset fits it
+    (environment dimensions, dataset, every model field); when none fits, the error names each
+    run skipped and why.
+    """
     import json
+
+    import yaml
 
     from skimo_cli.errors import CheckpointError
     from skimo_cli.paths import runs_root
+    from skimo_cli.presets.compare import preset_flags, preset_label, pretrained_mismatch
+    from skimo_cli.runlog.rundir import CONFIG
 
     root = runs_root(runs_dir) / preset_name
     candidates = []
@@ -386,40 +519,50 @@ def find_pretrained(preset_name: str, runs_dir: str | None) -> Path:
                 candidates.append(summary.parent)
         except (OSError, json.JSONDecodeError):
             continue
+    fix = f"run `skimo pretrain --preset {preset_name}` first, or pass --pretrained RUN_DIR"
     if not candidates:
         raise CheckpointError(
-            f"no finished pre-training run of preset '{preset_name}' under {root.parent}; "
-            f"run `skimo pretrain --preset {preset_name}` first, or pass --pretrained RUN_DIR"
+            f"no finished pre-training run of preset '{preset_name}' under {root.parent}; {fix}"
         )
-    return candidates[-1]
+    if preset is None:
+        return candidates[-1]
+    ours = preset.model_dump(mode="json")
+    skipped: list[str] = []
+    for run in reversed(candidates):
+        try:
+            raw = yaml.safe_load((run / CONFIG).read_text(encoding="utf-8"))
+        except (OSError, yaml.YAMLError) as e:
+            skipped.append(f"{run.name} (unreadable {CONFIG}: {type(e).__name__})")
+            continue
+        if not isinstance(raw, dict):
+            skipped.append(f"{run.name} ({CONFIG} is not a preset)")
+            continue
+        theirs = _as_schema_dict(raw, str(run / CONFIG))
+        problems = pretrained_mismatch(theirs, ours)
+        if not problems:
+            return run
+        more = f" (+{len(problems) - 2} more)" if len(problems) > 2 else ""
+        skipped.append(f"{run.name} ({preset_label(theirs)}: {'; '.join(problems[:2])}{more})")
+    raise CheckpointError(
+        f"no finished pre-training run under {root} fits {preset_label(ours)}; skipped "
+        + ", ".join(skipped)
+        + f"; pre-train with these presets first (`skimo pretrain {preset_flags(ours)}`), or "
+        "pass --pretrained RUN_DIR"
+    )
 
 
 def load_pretrained(path: Path, preset: Any) -> dict[str, Any]:
     """Load a pre-training checkpoint and check it fits ``preset`` (architecture, env dims)."""
-    from skimo_cli.engine.checkpoint import diff_presets, load_checkpoint
+    from skimo_cli.engine.checkpoint import load_checkpoint
     from skimo_cli.errors import CheckpointError
+    from skimo_cli.presets.compare import mismatch_message, pretrained_mismatch
 
     ckpt = load_checkpoint(path, kind="pretrain")
-    theirs = ckpt["preset"]
-    try:  # through today's schema: a checkpoint made before a field was added gets its default
-        from skimo_cli.presets import preset_from_dict, preset_to_dict
-
-        theirs = preset_to_dict(preset_from_dict(theirs, source=ckpt["path"]))
-    except SkimoError:
-        pass  # compare the raw dict: the mismatch message names the fields
+    theirs = _as_schema_dict(ckpt["preset"], ckpt["path"])
     ours = preset.model_dump(mode="json")
-    problems = [
-        f"env.{key}: {theirs.get('env', {}).get(key)!r} != {ours['env'][key]!r}"
-        for key in ("obs_dim", "action_dim", "dataset")
-        if theirs.get("env", {}).get(key) != ours["env"][key]
-    ]
-    problems += diff_presets(theirs.get("model", {}), ours["model"], "model.")
+    problems = pretrained_mismatch(theirs, ours)
     if problems:
-        raise CheckpointError(
-            f"{ckpt['path']} was pre-trained with another preset ({theirs.get('name')}): "
-            + "; ".join(problems[:5])
-            + (" ..." if len(problems) > 5 else "")
-        )
+        raise CheckpointError(mismatch_message(str(ckpt["path"]), theirs, ours, problems))
     return ckpt
 
 
@@ -575,7 +718,7 @@ def train(
     Without ``pretrained`` the newest finished pre-training run of the preset is used.
     ``seeds=K`` trains seeds 0..K-1 (``jobs`` processes at a time) and summarises over them.
     """
-    from skimo_cli.engine.device import resolve_device
+    from skimo_cli.engine.device import check_device_name, resolve_device
     from skimo_cli.envs.factory import require_env
 
     if steps is not None and steps <= 0:
@@ -586,7 +729,7 @@ def train(
         raise UsageError(f"--seeds must be positive (got {seeds})")
     if jobs <= 0:
         raise UsageError(f"--jobs must be positive (got {jobs})")
-    resolve_device(device)  # fail early on a bad --device
+    check_device_name(device)  # fail early on a bad --device (before torch loads)
     if resume is not None:
         return _train_resume(
             Path(resume).expanduser(), presets=presets, sets=sets, pretrained=pretrained,
@@ -599,7 +742,19 @@ def train(
         extra.append(f"rl.total_steps={steps}")
     preset = _resolve_preset(presets, extra)
     require_env(preset, "skimo train")  # an optional simulator (CALVIN): fail at once
-    pre = _absolute(Path(pretrained)) if pretrained else find_pretrained(preset.name, runs_dir)
+    pre = (
+        _absolute(Path(pretrained))
+        if pretrained
+        else find_pretrained(preset.name, runs_dir, preset)
+    )
+    if not pre.exists():
+        from skimo_cli.errors import CheckpointError
+
+        raise CheckpointError(
+            f"--pretrained {pre} does not exist (give a pre-training run directory or one of its "
+            "checkpoint .pt files)"
+        )
+    resolve_device(device)  # no CUDA for --device cuda: fail before any run starts
     payload = load_pretrained(pre, preset)  # validate once, before any run starts
     if on_pretrained is not None:
         on_pretrained(Path(payload["path"]))
@@ -658,7 +813,6 @@ def _train_resume(
     import yaml
 
     from skimo_cli.engine.device import resolve_device
-    from skimo_cli.engine.loops.downstream import TrainRun
     from skimo_cli.envs.factory import require_env
     from skimo_cli.errors import CheckpointError
     from skimo_cli.presets import preset_from_dict
@@ -692,6 +846,8 @@ def _train_resume(
         manifest = read_manifest(run)
         payload = _pretrained_for_resume(run, manifest, preset, pretrained)
         dev = resolve_device(device)
+        from skimo_cli.engine.loops.downstream import TrainRun
+
         job = TrainRun(preset, payload, run, device=dev, seed=preset.seed, resume=True)
         _record_resume(run, "train", manifest, preset, changed, job.env_step, argv, str(dev))
         if on_start is not None:
@@ -760,6 +916,21 @@ def evaluate(
     """
     import datetime as dt
 
+    from skimo_cli.engine.device import check_device_name
+    from skimo_cli.errors import CheckpointError
+
+    # argument errors before torch loads (they come back at once)
+    if episodes is not None and episodes <= 0:
+        raise UsageError(f"--episodes must be positive (got {episodes})")
+    if policy not in ("auto", "agent", "prior"):
+        raise UsageError(f"--policy must be auto, agent or prior (got '{policy}')")
+    check_device_name(device)
+    if not Path(target).expanduser().exists():
+        raise CheckpointError(
+            f"{Path(target).expanduser()} does not exist (give a run directory or a checkpoint "
+            ".pt file)"
+        )
+
     import torch
 
     from skimo_cli.engine.agent import SkiMoAgent
@@ -777,8 +948,6 @@ def evaluate(
     from skimo_cli.fsutil import atomic_write_json
     from skimo_cli.presets import preset_from_dict
 
-    if episodes is not None and episodes <= 0:
-        raise UsageError(f"--episodes must be positive (got {episodes})")
     dev = resolve_device(device)
     ckpt = load_checkpoint(Path(target))
     policy = _eval_policy(policy, ckpt, bool(overlays or sets))

@@ -139,7 +139,10 @@ def test_generate_without_a_generator_explains(tmp_path):
     res = runner.invoke(
         app, ["data", "fetch", "calvin", "--source", "generate", "--data-dir", str(tmp_path / "d")]
     )
-    assert res.exit_code == 3 and "--from PATH" in res.stderr and "--source official" in res.stderr
+    # a usage error (exit 2), one line, before anything is looked at or created
+    assert res.exit_code == 2 and "--from PATH" in res.stderr and "--source official" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and "'calvin'" in res.stderr
+    assert not (tmp_path / "d").exists()
 
 
 def test_from_unrecognised_path_names_the_formats(tmp_path):

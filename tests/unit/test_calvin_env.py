@@ -160,7 +160,8 @@ def test_cli_eval_fails_before_building_anything(tmp_path, monkeypatch):
     from skimo_cli.presets import load_preset, preset_to_dict
 
     preset = preset_to_dict(load_preset("calvin", ["debug"], []))
-    fake = {"path": str(tmp_path / "x.pt"), "preset": preset, "state": {"model": {}}, "step": 0}
+    fake = {"path": str(tmp_path / "x.pt"), "kind": "train", "preset": preset,
+            "state": {"model": {}}, "step": 0}  # fmt: skip
     monkeypatch.setattr(checkpoint, "load_checkpoint", lambda *_a, **_k: fake)
 
     def must_not_build(*_a, **_k):

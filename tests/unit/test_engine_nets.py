@@ -174,8 +174,11 @@ def test_fused_mlp_float32_with_the_native_kernels_matches_float64(
     ref = ref_mlp._plain(x64)
     ref_grads = torch.autograd.grad((ref * up.double()).sum(), [x64, *ref_mlp.parameters()])
     torch.testing.assert_close(out.double(), ref, atol=2e-6, rtol=1e-5)
+    # atol: a float32 pre-activation within rounding of 0 can fall on the other side of ReLU's
+    # kink than in float64, moving one row's share of a weight gradient (6e-5 seen on an AVX2
+    # host, where MKL also orders the 3,000-row sums differently); a wrong kernel is off by O(1)
     for a, b in zip(grads, ref_grads, strict=True):
-        torch.testing.assert_close(a.double(), b, atol=5e-5, rtol=1e-4)
+        torch.testing.assert_close(a.double(), b, atol=2e-4, rtol=1e-4)
 
 
 def test_fused_mlp_gradcheck_small() -> None:

@@ -550,7 +550,9 @@ def test_kl_noise_every_implementation_gives_the_stream(n, monkeypatch, tmp_path
     like = torch.zeros(1)
     native_out = kl_noise(key, (n,), like)
     assert native.try_kl_normal(key, torch.empty(n))  # the kernel, not a fallback, ran above
-    torch.testing.assert_close(native_out.double(), ref, atol=1e-6, rtol=1e-6)
+    # float32 log / sin / cos: within a few ulp of the float64 definition (1.6e-6 at worst on an
+    # AVX2 host); a wrong Philox word, lane or group would be off by O(1)
+    torch.testing.assert_close(native_out.double(), ref, atol=4e-6, rtol=1e-5)
     import ctypes  # the portable C loop (CPUs without AVX-512)
 
     out = tmp_path / "portable.so"
@@ -564,7 +566,7 @@ def test_kl_noise_every_implementation_gives_the_stream(n, monkeypatch, tmp_path
     from skimo_cli.engine.distributions import philox_normal
 
     torch.testing.assert_close(philox_normal(key, n, "cpu").double(), ref, atol=5e-6, rtol=1e-5)
-    torch.testing.assert_close(kl_noise(key, (n,), like.double()), ref, atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(kl_noise(key, (n,), like.double()), ref, atol=4e-6, rtol=1e-5)
 
 
 def test_kl_noise_without_the_native_library_is_torch_randn_seeded_with_the_key(monkeypatch):

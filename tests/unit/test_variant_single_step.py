@@ -258,7 +258,8 @@ def test_planner_finds_the_optimum_through_the_single_step_model():
         skill_dim=3,
     )
     cfg = load_preset("maze", []).cem
-    sched = P.PlanSchedule(horizon=2, std_bound=0.5)
+    # the schedule's end (0.01): sigma may shrink to it under either std_schedule reading
+    sched = P.PlanSchedule(horizon=2, std_bound=0.01)
     with CountCalls(world.dynamics) as c:
         skill, mean, _ = P.cem_plan(model, torch.zeros(3), None, sched, cfg, 0.99, gen(3),
                                     explore=False)  # fmt: skip

@@ -6,7 +6,7 @@ import typer
 
 from skimo_cli import __version__
 from skimo_cli.cli.commands import ablate as ablate_cmd
-from skimo_cli.cli.commands import data, logs, presets
+from skimo_cli.cli.commands import data, logs, presets, pretrain_import
 from skimo_cli.cli.commands import eval as eval_cmd
 from skimo_cli.cli.commands import pretrain as pretrain_cmd
 from skimo_cli.cli.commands import report as report_cmd
@@ -22,7 +22,9 @@ app = typer.Typer(
 app.add_typer(data.app, name="data")
 app.add_typer(presets.app, name="presets")
 app.add_typer(logs.app, name="logs")
-app.command("pretrain")(pretrain_cmd.pretrain)
+app.command("pretrain", cls=pretrain_import.PretrainCommand, epilog=pretrain_import.EPILOG)(
+    pretrain_cmd.pretrain
+)  # `skimo pretrain import CKPT` dispatches on its first argument
 app.command("train")(train_cmd.train)
 app.command("eval")(eval_cmd.eval_)
 app.command("ablate")(ablate_cmd.ablate)

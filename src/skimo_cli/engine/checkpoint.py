@@ -36,6 +36,7 @@ import torch
 
 from skimo_cli.errors import CheckpointError
 from skimo_cli.fsutil import atomic_write_text, named_os_error
+from skimo_cli.presets.compare import diff_presets  # noqa: F401  (re-exported)
 
 FORMAT = "skimo-checkpoint"
 VERSION = 1
@@ -172,19 +173,6 @@ def _remedy(file: Path) -> str:
             f"{file.parent / LATEST} to resume from it) or re-create this one"
         )
     return "re-create it by running the command that wrote it again"
-
-
-def diff_presets(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[str]:
-    """Dotted paths whose values differ between two preset dicts (for mismatch messages)."""
-    out: list[str] = []
-    for key in sorted(set(a) | set(b)):
-        va, vb = a.get(key), b.get(key)
-        path = f"{prefix}{key}"
-        if isinstance(va, dict) and isinstance(vb, dict):
-            out.extend(diff_presets(va, vb, path + "."))
-        elif va != vb:
-            out.append(f"{path}: {va!r} != {vb!r}")
-    return out
 
 
 def load_for_resume(run: Path, kind: str, preset: Any, learner: Any) -> dict[str, Any]:

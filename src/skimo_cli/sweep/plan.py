@@ -286,7 +286,10 @@ def build_plan(spec: SweepSpec, *, now: _dt.datetime | None = None) -> Plan:
     from skimo_cli.presets import load_preset, preset_to_dict
 
     if not spec.presets:
-        raise UsageError("give a preset: --preset maze (then overlays: --preset debug ...)")
+        raise UsageError(
+            "skimo ablate needs a base preset: --preset maze|kitchen|misaligned_kitchen|calvin "
+            "(then overlays: --preset debug ...)"
+        )
     if (spec.param is None) == (spec.variants is None):
         raise UsageError("give either --param KEY --values V1,V2,... or --variant NAME[,NAME...]")
     if spec.param is not None and not spec.values:

@@ -60,7 +60,7 @@ def run_sweep(
     on_plan: Callable[[sp.Plan, dict[str, Any]], None] | None,
     on_event: Callable[[str, dict[str, Any]], None] | None,
 ) -> dict[str, Any]:
-    from skimo_cli.engine.device import resolve_device
+    from skimo_cli.engine.device import check_device_name, resolve_device
 
     if jobs <= 0:
         raise UsageError(f"--jobs must be positive (got {jobs})")
@@ -68,13 +68,14 @@ def run_sweep(
         raise UsageError(f"--executor {executor!r}: choose one of {', '.join(ex.EXECUTORS)}")
     if address is not None and executor != "ray":
         raise UsageError("--address is for --executor ray (a Ray cluster)")
-    resolve_device(device)  # fail early on a bad --device
+    check_device_name(device)  # fail early on a bad --device (before torch loads)
     spec = sp.SweepSpec(
         presets=list(presets), sets=list(sets), param=param, values=values, variants=variants,
         seeds=seeds, steps=steps, pretrain_steps=pretrain_steps, pretrained=pretrained, out=out,
         runs_dir=runs_dir, data_dir=data_dir,
     )  # fmt: skip
     plan = sp.build_plan(spec)
+    resolve_device(device)  # --device cuda without a GPU: before any cell starts
     states = sp.inspect_plan(plan)
     rows = plan_rows(plan, states)
     if on_plan is not None:

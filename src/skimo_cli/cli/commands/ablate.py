@@ -11,10 +11,22 @@ from rich.table import Table
 
 from skimo_cli import api
 from skimo_cli.cli.common import err_console, guarded, out_console, print_json
+from skimo_cli.errors import UsageError
 
 
-def _split(text: str | None) -> list[str] | None:
-    return None if text is None else [v for v in (x.strip() for x in text.split(",")) if v]
+def _split(text: str | None, option: str) -> list[str] | None:
+    """``1,3,10`` -> ``["1", "3", "10"]``; an empty value (``1,,5``) is refused, not dropped."""
+    if text is None:
+        return None
+    parts = [x.strip() for x in text.split(",")]
+    empty = [i for i, v in enumerate(parts, 1) if not v]
+    if empty:
+        where = ", ".join(str(i) for i in empty)
+        raise UsageError(
+            f"{option} {text!r}: value {where} of {len(parts)} is empty; give comma-separated "
+            "values without empty ones, e.g. 1,3,10"
+        )
+    return parts
 
 
 def _plan_table(plan: Any, rows: list[dict[str, Any]]) -> Table:
@@ -51,7 +63,8 @@ def ablate(
         [],
         "--preset",
         "-p",
-        help="Base preset, then overlays in order: --preset maze --preset debug.",
+        help="Required: the base preset (maze, kitchen, misaligned_kitchen, calvin), then "
+        "overlays in order: --preset maze --preset debug.",
     ),
     param: str | None = typer.Option(
         None,
@@ -70,12 +83,16 @@ def ablate(
     ),
     seeds: int = typer.Option(1, "--seeds", help="Train seeds 0..K-1 of every value."),
     steps: int | None = typer.Option(
-        None, "--steps", help="Env steps per train cell (default: rl.total_steps)."
+        None,
+        "--steps",
+        help="Env steps per train cell (default: rl.total_steps). Train cells only: give "
+        "--pretrain-steps too for a short sweep.",
     ),
     pretrain_steps: int | None = typer.Option(
         None,
         "--pretrain-steps",
-        help="Steps of each pre-training the sweep runs (default: pretrain.steps).",
+        help="Steps of each pre-training the sweep runs (default: pretrain.steps; --steps "
+        "leaves them unchanged).",
     ),
     pretrained: str | None = typer.Option(
         None,
@@ -116,6 +133,15 @@ def ablate(
 
     def on_plan(plan: Any, info: dict[str, Any]) -> None:
         (con if json_ else out_console()).print(_plan_table(plan, info["rows"]))
+        pre = [r for r in info["rows"] if r["kind"] == "pretrain" and r["state"] != "done"]
+        if steps is not None and pretrain_steps is None and pre:
+            most = max(r["steps"] for r in pre)
+            con.print(
+                f"[yellow]note:[/] --steps {steps:,} sets the train cells only; the "
+                f"{len(pre)} pre-training cell(s) run {most:,} steps each (pretrain.steps): "
+                "give --pretrain-steps N for a short sweep",
+                highlight=False,
+            )
 
     prog = Progress(
         TextColumn("[bold]{task.description}"),
@@ -156,8 +182,8 @@ def ablate(
 
     with prog:
         summary = api.ablate(
-            presets=list(preset), sets=list(set_), param=param, values=_split(values),
-            variants=_split(variant), seeds=seeds, steps=steps, pretrain_steps=pretrain_steps,
+            presets=list(preset), sets=list(set_), param=param, values=_split(values, "--values"),
+            variants=_split(variant, "--variant"), seeds=seeds, steps=steps, pretrain_steps=pretrain_steps,
             pretrained=pretrained, executor=executor, jobs=jobs, address=address, out=out,
             device=device, data_dir=data_dir, runs_dir=runs_dir, dry_run=dry_run,
             argv=list(sys.argv), on_plan=on_plan, on_event=on_event,

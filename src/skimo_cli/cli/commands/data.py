@@ -37,8 +37,8 @@ def fetch(
         None,
         "--source",
         help="official: download the authors' file (Google Drive). generate: build it here "
-        "(Maze, Kitchen). Default: convert an already downloaded official copy if present, "
-        "else generate.",
+        "(Maze and Kitchen only; CALVIN has no generator). Default: convert an already "
+        "downloaded official copy if present, else generate (Maze, Kitchen).",
     ),
     from_file: str | None = typer.Option(
         None,

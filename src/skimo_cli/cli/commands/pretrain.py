@@ -70,24 +70,21 @@ def pretrain(
         graceful_stop() as should_stop,
         loop_progress("pretrain", con) as prog,
     ):
-        task = prog.add_task("pretrain", total=None, info="")
-        from skimo_cli.engine.loops.pretrain import PretrainHooks
+        from skimo_cli.engine.loops.hooks import PretrainHooks
 
         def on_start(run: Path, job: Any) -> None:
             con.print(f"[dim]run directory: {run}[/]")
-            prog.update(task, completed=job.step)
+            prog.start(job.step, job.preset.pretrain.steps)
 
         def on_step(step: int, total: int, metrics: dict[str, float]) -> None:
-            prog.update(task, completed=step, total=total, info=_short(metrics))
+            prog.update(step, total, info=_short(metrics))
 
         def on_validation(step: int, metrics: dict[str, float]) -> None:
-            if not con.is_terminal:
-                return
             pos = metrics.get("pred/pos_error_final")
             extra = (
                 f", open-loop position error after N skills {pos:.3f}" if pos is not None else ""
             )
-            prog.console.print(f"[dim]step {step}: val {_short(metrics)}{extra}[/]")
+            prog.print(f"[dim]step {step}: val {_short(metrics)}{extra}[/]")
 
         set_threads(threads)
         summary = api.pretrain(

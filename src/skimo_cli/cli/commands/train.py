@@ -65,26 +65,24 @@ def train(
     con = err_console()
     with (
         graceful_stop() as should_stop,
-        loop_progress("train", con) as prog,
+        loop_progress("train", con, unit="env steps") as prog,
     ):
-        task = prog.add_task("train", total=None, info="")
-        from skimo_cli.engine.loops.downstream import TrainHooks
+        from skimo_cli.engine.loops.hooks import TrainHooks
 
         state: dict[str, Any] = {"episodes": 0, "score": None, "loss": None}
 
-        def render(step: int, total: int | None = None) -> None:
+        def info() -> str:
             score = "-" if state["score"] is None else f"{state['score']:.2f}"
             loss = "" if state["loss"] is None else f"  model loss {state['loss']:.3g}"
-            prog.update(
-                task,
-                completed=step,
-                total=total,
-                info=f"episodes {state['episodes']}  score {score}{loss}",
-            )
+            return f"episodes {state['episodes']}  score {score}{loss}"
+
+        def render(step: int) -> None:
+            prog.update(step, info=info())
 
         def on_start(run: Path, job: Any) -> None:
             con.print(f"[dim]run directory: {run}[/]")
-            render(job.env_step, job.preset.rl.total_steps if steps is None else steps)
+            prog.info = info()
+            prog.start(job.env_step, job.preset.rl.total_steps)
 
         def on_episode(rec: dict[str, Any]) -> None:
             state["episodes"], state["score"] = rec["episode"], rec["score"]
@@ -95,8 +93,7 @@ def train(
             render(step)
 
         def on_eval(step: int, m: dict[str, float]) -> None:
-            if con.is_terminal:
-                prog.console.print(f"[dim]step {step:,}: evaluation score {m['score']:.3f}[/]")
+            prog.print(f"[dim]step {step:,}: evaluation score {m['score']:.3f}[/]")
 
         set_threads(threads)
         summary = api.train(

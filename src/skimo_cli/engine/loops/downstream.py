@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +29,7 @@ import torch
 from skimo_cli.engine.agent import SkiMoAgent
 from skimo_cli.engine.checkpoint import load_for_resume, save_checkpoint
 from skimo_cli.engine.loops.evaluate import subtask_flags
+from skimo_cli.engine.loops.hooks import TrainHooks
 from skimo_cli.engine.replay import EpisodeReplay, rng_from_state, rng_state
 from skimo_cli.engine.rl_learner import RLLearner
 from skimo_cli.envs.factory import env_spec, make_env
@@ -47,14 +46,6 @@ from skimo_cli.runlog.metrics import MetricsWriter
 from skimo_cli.runlog.rundir import CONFIG, read_manifest
 
 SUMMARY_FILE = "summary.json"
-
-
-@dataclass
-class TrainHooks:
-    on_episode: Callable[[dict[str, Any]], None] | None = None
-    on_update: Callable[[int, dict[str, float]], None] | None = None
-    on_eval: Callable[[int, dict[str, float]], None] | None = None
-    should_stop: Callable[[], bool] = field(default=lambda: False)
 
 
 def episode_score(preset: Preset, ret: float, info: dict[str, Any]) -> float:

@@ -22,8 +22,6 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +31,7 @@ import torch
 from skimo_cli.data.formats import Dataset
 from skimo_cli.engine.checkpoint import load_for_resume, save_checkpoint
 from skimo_cli.engine.learner import PretrainLearner
+from skimo_cli.engine.loops.hooks import PretrainHooks
 from skimo_cli.engine.losses import pretrain_loss
 from skimo_cli.engine.replay import WindowSampler, rng_from_state, rng_state, split_indices
 from skimo_cli.engine.world_model import SkiMoModel, build_model
@@ -52,15 +51,6 @@ from skimo_cli.runlog.rundir import CONFIG, read_manifest
 SUMMARY_FILE = "summary.json"
 VAL_SEED = 20220901  # fixed validation windows / loss noise, independent of the run's seed
 LOG_NS_PER_STEP = 1_000_000  # MCAP log time = step x 1 ms (deterministic, monotonic)
-
-
-@dataclass
-class PretrainHooks:
-    """Callbacks from the loop to whoever drives it (the CLI renders; tests record)."""
-
-    on_step: Callable[[int, int, dict[str, float]], None] | None = None
-    on_validation: Callable[[int, dict[str, float]], None] | None = None
-    should_stop: Callable[[], bool] = field(default=lambda: False)
 
 
 def check_dataset(preset: Preset, ds: Dataset) -> None:
