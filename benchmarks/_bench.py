@@ -145,3 +145,31 @@ def print_rows(rows: list[tuple[str, str]]) -> None:
     width = max(len(k) for k, _ in rows)
     for k, v in rows:
         print(f"{k:<{width}}  {v}")
+
+
+def maze_train_job(tmp, episode_length: int, name: str):
+    """A downstream ``TrainRun`` on the Table 2 Maze preset with random weights (speed does not
+    depend on them) in the folder ``tmp``, its schedules at their end (N = 10, past warm-up) and
+    no evaluation, checkpoint or plan log due: what ``train.py`` and ``threads.py`` time."""
+    import torch
+
+    from skimo_cli.engine.loops.downstream import TrainRun
+    from skimo_cli.engine.world_model import build_model
+    from skimo_cli.presets import load_preset, preset_to_dict
+    from skimo_cli.runlog.rundir import create_run_dir
+
+    preset = load_preset(
+        "maze", [], [f"env.episode_length={episode_length}", "rl.total_steps=100000000"]
+    )
+    model = build_model(preset)
+    payload = {
+        "kind": "pretrain",
+        "path": "<random init>",
+        "preset": preset_to_dict(preset),
+        "state": {"model": model.state_dict()},
+    }
+    run = create_run_dir(Path(tmp), preset, name, seed=0, device="cpu", argv=[])
+    job = TrainRun(preset, payload, run, device=torch.device("cpu"), seed=0)
+    job.env_step = job.schedule_step = preset.rl.warmup_steps + preset.cem.horizon_decay_steps
+    job.next_eval = job.next_checkpoint = job.next_plan_log = 10**12
+    return preset, job

@@ -40,7 +40,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
-from _bench import machine_info, make_report, write_report  # noqa: E402
+from _bench import machine_info, make_report, maze_train_job, write_report  # noqa: E402
 
 SETTINGS: dict[str, dict[str, str]] = {
     "skimo default": {},
@@ -76,28 +76,8 @@ def _pretrain_rate(updates: int) -> float:
 
 
 def _train_rate(env_steps: int) -> float:
-    import torch
-
-    from skimo_cli.engine.loops.downstream import TrainRun
-    from skimo_cli.engine.world_model import build_model
-    from skimo_cli.presets import load_preset, preset_to_dict
-    from skimo_cli.runlog.rundir import create_run_dir
-
-    preset = load_preset(
-        "maze", [], [f"env.episode_length={env_steps}", "rl.total_steps=100000000"]
-    )
-    model = build_model(preset)
-    payload = {
-        "kind": "pretrain",
-        "path": "<random init>",
-        "preset": preset_to_dict(preset),
-        "state": {"model": model.state_dict()},
-    }
     with tempfile.TemporaryDirectory() as tmp:
-        run = create_run_dir(Path(tmp), preset, "bench-threads", seed=0, device="cpu", argv=[])
-        job = TrainRun(preset, payload, run, device=torch.device("cpu"), seed=0)
-        job.env_step = job.schedule_step = preset.rl.warmup_steps + preset.cem.horizon_decay_steps
-        job.next_eval = job.next_checkpoint = job.next_plan_log = 10**12
+        _preset, job = maze_train_job(tmp, env_steps, "bench-threads")
         job.run_until(job.env_step + env_steps)  # plans only: fills the replay
         t = time.perf_counter()
         job.run_until(job.env_step + env_steps)  # plans + update rounds

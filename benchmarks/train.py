@@ -26,7 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 # Runs as `python benchmarks/train.py`, so sys.path[0] is benchmarks/ and `_bench` imports.
-from _bench import NOTE, machine_info, matmul_rate, write_report  # noqa: E402
+from _bench import NOTE, machine_info, matmul_rate, maze_train_job, write_report  # noqa: E402
 from rl_update import update_flops  # noqa: E402
 
 
@@ -42,26 +42,8 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    from skimo_cli.engine.loops.downstream import TrainRun
-    from skimo_cli.engine.world_model import build_model
-    from skimo_cli.presets import load_preset, preset_to_dict
-    from skimo_cli.runlog.rundir import create_run_dir
-
-    preset = load_preset(
-        "maze", [], [f"env.episode_length={args.steps}", "rl.total_steps=100000000"]
-    )
-    model = build_model(preset)
-    payload = {
-        "kind": "pretrain",
-        "path": "<random init>",
-        "preset": preset_to_dict(preset),
-        "state": {"model": model.state_dict()},
-    }
     with tempfile.TemporaryDirectory() as tmp:
-        run = create_run_dir(Path(tmp), preset, "bench-train", seed=0, device="cpu", argv=sys.argv)
-        job = TrainRun(preset, payload, run, device=torch.device("cpu"), seed=0)
-        job.env_step = job.schedule_step = preset.rl.warmup_steps + preset.cem.horizon_decay_steps
-        job.next_eval = job.next_checkpoint = job.next_plan_log = 10**12
+        preset, job = maze_train_job(tmp, args.steps, "bench-train")
         t0 = time.perf_counter()
         job.run_until(job.env_step + args.steps)  # episode 1: plans only (replay still empty)
         t1 = time.perf_counter()

@@ -176,6 +176,25 @@ def _resolve_preset(presets: list[str], sets: list[str]) -> Any:
     return load_preset(presets[0], presets[1:], sets)
 
 
+def _run_preset(run: Path, seed: int | None) -> Any:
+    """The preset a run directory was started with (its ``config.yaml``); ``seed``, if given on
+    resume, must be the run's own."""
+    import yaml
+
+    from skimo_cli.errors import CheckpointError
+    from skimo_cli.presets import preset_from_dict
+    from skimo_cli.runlog.rundir import CONFIG
+
+    own = preset_from_dict(
+        yaml.safe_load((run / CONFIG).read_text(encoding="utf-8")), source=str(run / CONFIG)
+    )
+    if seed is not None and seed != own.seed:
+        raise CheckpointError(
+            f"--seed {seed} differs from the run's seed {own.seed}; drop --seed to resume"
+        )
+    return own
+
+
 def pretrain(
     *,
     presets: list[str],
@@ -202,13 +221,10 @@ def pretrain(
     import contextlib
     import shutil
 
-    import yaml
-
     from skimo_cli.data.formats import load_dataset, resolve_dataset_path
     from skimo_cli.engine.device import check_device_name, resolve_device
     from skimo_cli.errors import CheckpointError
     from skimo_cli.paths import runs_root
-    from skimo_cli.presets import preset_from_dict
     from skimo_cli.runlog.lock import dir_lock
     from skimo_cli.runlog.resume import resume_preset
     from skimo_cli.runlog.rundir import CONFIG, create_run_dir, read_manifest
@@ -242,13 +258,7 @@ def pretrain(
     with contextlib.ExitStack() as stack:
         if resume is not None:
             stack.enter_context(dir_lock(run, "skimo pretrain"))
-            own = preset_from_dict(
-                yaml.safe_load((run / CONFIG).read_text(encoding="utf-8")), source=str(run / CONFIG)
-            )
-            if seed is not None and seed != own.seed:
-                raise CheckpointError(
-                    f"--seed {seed} differs from the run's seed {own.seed}; drop --seed to resume"
-                )
+            own = _run_preset(run, seed)
             preset, changed = resume_preset(
                 own, "pretrain", run=run, presets=presets, sets=sets, steps=steps
             )
@@ -810,12 +820,10 @@ def _train_resume(
     on_start: Callable[[Path, Any], None] | None,
 ) -> dict[str, Any]:
     """``skimo train --resume RUN``: continue one run exactly, under its lock."""
-    import yaml
 
     from skimo_cli.engine.device import resolve_device
     from skimo_cli.envs.factory import require_env
     from skimo_cli.errors import CheckpointError
-    from skimo_cli.presets import preset_from_dict
     from skimo_cli.runlog.lock import dir_lock
     from skimo_cli.runlog.resume import resume_preset
     from skimo_cli.runlog.rundir import CONFIG, read_manifest
@@ -832,13 +840,7 @@ def _train_resume(
             f"--jobs has no effect with --resume (it continues the one run {run}); drop it"
         )
     with dir_lock(run, "skimo train"):
-        own = preset_from_dict(
-            yaml.safe_load((run / CONFIG).read_text(encoding="utf-8")), source=str(run / CONFIG)
-        )
-        if seed is not None and seed != own.seed:
-            raise CheckpointError(
-                f"--seed {seed} differs from the run's seed {own.seed}; drop --seed to resume"
-            )
+        own = _run_preset(run, seed)
         preset, changed = resume_preset(
             own, "train", run=run, presets=presets, sets=sets, steps=steps
         )
