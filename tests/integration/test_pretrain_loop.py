@@ -363,8 +363,17 @@ def test_kill_9_after_20_s_keeps_every_message_older_than_the_flush_interval(tmp
     start = time.monotonic()
     proc = _start_pretrain(tmp_path, data_root)
     seen: dict[int, float] = {}  # train step -> when its metrics line appeared
+
+    def old_enough() -> int:  # steps logged more than a flush interval (+ margin) ago
+        now = time.monotonic()
+        return sum(t < now - FLUSH_SECONDS - 0.5 for t in seen.values())
+
     try:
-        while time.monotonic() - start < 20:
+        # 20 s after the start, later only while a loaded host has not logged 3 steps old
+        # enough for the check to mean something (at most 120 s)
+        while time.monotonic() - start < 20 or (
+            old_enough() < 3 and time.monotonic() - start < 120
+        ):
             assert proc.poll() is None, proc.stderr.read()
             for path in (tmp_path / "runs").rglob("metrics.jsonl"):
                 for m in read_metrics(path.parent):
