@@ -90,3 +90,29 @@ def test_golden_maze_checkpoint_needs_the_official_layer_counts(tmp_path):
     assert res.exit_code == 6
     assert "--preset maze --preset official" in res.output
     assert not any(tmp_path.rglob("manifest.json"))
+
+
+def test_acceptance_command_with_the_sizes_overlay(tmp_path):
+    """Issue 15's command on the Maze fixture, its small sizes as a committed overlay file;
+    `skimo train --pretrained RUN` then starts from the imported run."""
+    sizes = str(FIXTURES / "golden_sizes.yaml")
+    runner = CliRunner()
+    res = runner.invoke(app, ["pretrain", "import", str(FIXTURES / "maze_official.pt"),
+                              "--preset", "maze", "--preset", "official", "--preset", sizes,
+                              "--runs-dir", str(tmp_path), "--json"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    run = json.loads(res.stdout)["run"]
+    assert load_preset("maze", ["official", sizes]) == load_preset(
+        "maze", ["official"], SETS["maze"]
+    ).model_copy(update={"overlays": ("official", "golden_sizes")})
+    tiny = ["rl.warmup_steps=100", "rl.env_steps_per_update=100", "env.episode_length=100",
+            "rl.planning_horizon=2", "rl.batch_size=8", "rl.minibatches_per_update=1",
+            "cem.iterations=2", "cem.num_samples=16", "cem.num_elites=4", "cem.num_policy_trajs=2"]  # fmt: skip
+    res = runner.invoke(
+        app,
+        ["train", "--preset", "maze", "--preset", "official", "--preset", sizes, "--pretrained", run,
+         "--steps", "300", "--runs-dir", str(tmp_path / "t"), "--json"]
+        + [a for s in tiny for a in ("--set", s)],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["runs"][0]["finished"]
