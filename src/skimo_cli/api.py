@@ -1003,8 +1003,8 @@ def evaluate(
         counter = {"t": 0}
         spec = env_spec(preset)
 
-        positions: dict[int, list[Any]] = {}  # Maze: the episodes' paths (coverage picture)
-        maze = preset.env.kind == "maze"
+        positions: dict[int, list[Any]] = {}  # prior on Maze: the paths (coverage picture)
+        maze = preset.env.kind == "maze" and policy == "prior"
 
         def on_step(ep: int, t: int, obs, action, reward: float, done: bool, skill) -> None:
             if maze:

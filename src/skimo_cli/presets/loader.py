@@ -226,10 +226,7 @@ def apply_overlays(
         if base_name in per:
             data = _deep_merge(data, per[base_name] or {})
         applied.append(ov_path.stem)
-    data = copy.deepcopy(data)
-    for expr in sets:
-        parts, value = parse_set(expr)
-        _apply_set(data, parts, value, expr)
+    data = apply_sets(data, sets)
     data["overlays"] = applied
     return data
 
