@@ -16,6 +16,7 @@ cem:
   std_schedule: lower_bound     # §8 #11: 0.5 -> 0.01 is the lower bound, upper clamp 2
   std_clamp_max: 2.0
   action_selection: elite       # §8 #12
+  eval_selection: elite         # §4.5: in evaluation the elite is still drawn (no noise)
 per_preset:
   maze:
     cem:

@@ -952,9 +952,15 @@ def evaluate(
 
     dev = resolve_device(device)
     ckpt = load_checkpoint(Path(target))
-    policy = _eval_policy(policy, ckpt, bool(overlays or sets))
+    policy = _eval_policy(policy, ckpt, bool(overlays), sets or [])
     if policy == "prior":
         preset = _prior_eval_preset(ckpt, overlays or [], sets or [])
+    elif sets:  # acting-only fields (cem.*, rl.use_cem): the model and task stay the run's
+        from skimo_cli.presets.loader import apply_overlays
+
+        preset = preset_from_dict(
+            apply_overlays(dict(ckpt["preset"]), [], list(sets)), source=ckpt["path"]
+        )
     else:
         preset = preset_from_dict(ckpt["preset"], source=ckpt["path"])
     require_env(preset, "skimo eval")  # an optional simulator (CALVIN): fail before building
@@ -1051,6 +1057,8 @@ def evaluate(
             "checkpoint": ckpt["path"],
             "preset": preset.name,
             "policy": policy,
+            "overrides": [*(overlays or []), *(sets or [])],
+            "eval_selection": preset.cem.eval_selection if preset.rl.use_cem else None,
             ("env_step" if policy == "agent" else "pretrain_step"): int(ckpt["step"]),
             "seed": s,
             "metric": spec.score_name,
@@ -1074,7 +1082,14 @@ def evaluate(
     return report
 
 
-def _eval_policy(policy: str, ckpt: dict[str, Any], changes_preset: bool) -> str:
+# Fields `skimo eval --set` may change on a trained agent: how it acts, not what it learnt or
+# the task it was trained for.
+AGENT_EVAL_SET_PREFIXES = ("cem.", "rl.use_cem=")
+
+
+def _eval_policy(
+    policy: str, ckpt: dict[str, Any], changes_preset: bool, sets: tuple[str, ...] | list[str] = ()
+) -> str:
     """Which policy ``skimo eval`` runs on ``ckpt`` (see :func:`evaluate`); bad pairs refused."""
     kind = ckpt.get("kind")
     if policy not in ("auto", "agent", "prior"):
@@ -1093,9 +1108,16 @@ def _eval_policy(policy: str, ckpt: dict[str, Any], changes_preset: bool) -> str
         )
     if changes_preset and policy != "prior":
         raise UsageError(
-            "--preset/--set apply to --policy prior only (a trained agent is evaluated on the "
+            "--preset applies to --policy prior only (a trained agent is evaluated on the "
             "task it was trained for)"
         )
+    if policy != "prior":
+        for item in sets:
+            if not item.strip().startswith(AGENT_EVAL_SET_PREFIXES):
+                raise UsageError(
+                    f"--set {item}: on a trained agent only how it acts can change (cem.* or "
+                    "rl.use_cem), not the model or the task it was trained for"
+                )
     return policy
 
 

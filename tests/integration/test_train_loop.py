@@ -234,3 +234,13 @@ def test_eval_prior_on_a_pretraining_run(tmp_path, pretrained):
     assert res.exit_code == 2 and "pre-training run it started from" in res.stderr
     res = runner.invoke(app, ["eval", r["run"], "--preset", "maze_near"])
     assert res.exit_code == 2 and "--policy prior only" in res.stderr
+    # how a trained agent acts may change (cem.*, rl.use_cem); its model or task may not
+    res = runner.invoke(app, ["eval", r["run"], "-n", "1", "--set", "cem.eval_selection=mean", "--json"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    ev = json.loads(res.stdout)
+    assert ev["policy"] == "agent" and ev["eval_selection"] == "mean"
+    assert ev["overrides"] == ["cem.eval_selection=mean"]
+    res = runner.invoke(app, ["eval", r["run"], "--set", "env.goal=[16,24]"])
+    assert res.exit_code == 2 and "--set env.goal=[16,24]" in res.stderr
+    res = runner.invoke(app, ["eval", r["run"], "--set", "cem.eval_selection=median"])
+    assert res.exit_code == 2 and "eval_selection" in res.stderr

@@ -183,7 +183,12 @@ def test_warm_start_reaches_the_plan_only_when_enabled():
     ],
 )
 def test_cem_finds_the_optimum(selection, schedule_kind, init_std, env_step):
-    cfg = cem_cfg(action_selection=selection, std_schedule=schedule_kind, init_std=init_std)
+    cfg = cem_cfg(
+        action_selection=selection,
+        eval_selection="mean" if selection == "gaussian" else "elite",
+        std_schedule=schedule_kind,
+        init_std=init_std,
+    )
     preset = load_preset("maze", [])
     sched = dataclasses.replace(P.planning_schedule(cfg, preset.rl, env_step), horizon=3)
     lo, hi = P.std_bounds(cfg, sched)
@@ -203,7 +208,7 @@ def test_cem_finds_the_optimum(selection, schedule_kind, init_std, env_step):
 
 def test_explore_false_adds_no_noise_and_elite_draw_is_an_elite():
     model, sched = analytic_model(), P.PlanSchedule(horizon=2, std_bound=0.5)
-    cfg = cem_cfg(action_selection="gaussian", iterations=3)
+    cfg = cem_cfg(action_selection="gaussian", eval_selection="mean", iterations=3)
     skill, mean, _ = P.cem_plan(model, torch.zeros(4), None, sched, cfg, 0.99, gen(), explore=False)
     assert torch.equal(skill, mean[0].clamp(-cfg.clamp, cfg.clamp))
     noisy, mean2, _ = P.cem_plan(model, torch.zeros(4), None, sched, cfg, 0.99, gen(), explore=True)
@@ -217,6 +222,28 @@ def test_explore_false_adds_no_noise_and_elite_draw_is_an_elite():
     assert (firsts == skill).all(-1).any()  # exactly one elite's first skill
     noisy, _, stats = P.cem_plan(model, torch.zeros(4), None, sched, cfg, 0.99, gen(), explore=True)
     assert not (stats["elite_actions"][:, 0] == noisy).all(-1).any()
+
+
+def test_eval_selection_decides_the_evaluation_skill_only():
+    """Training follows action_selection; evaluation (explore=False) follows eval_selection."""
+    model, sched = analytic_model(), P.PlanSchedule(horizon=2, std_bound=0.5)
+    # the default: Gaussian in training (Algorithm 2 line 8), an elite in evaluation (official)
+    cfg = cem_cfg(action_selection="gaussian", iterations=3)
+    assert cfg.eval_selection == "elite"
+    skill, mean, stats = P.cem_plan(
+        model, torch.zeros(4), None, sched, cfg, 0.99, gen(), explore=False
+    )
+    assert (stats["elite_actions"][:, 0] == skill).all(-1).any()
+    assert not torch.equal(skill, mean[0].clamp(-cfg.clamp, cfg.clamp))
+    # the training draw is unchanged by eval_selection (same generator, same numbers)
+    a, _, _ = P.cem_plan(model, torch.zeros(4), None, sched, cfg, 0.99, gen(), explore=True)
+    cfg_mean = cem_cfg(action_selection="gaussian", eval_selection="mean", iterations=3)
+    b, _, _ = P.cem_plan(model, torch.zeros(4), None, sched, cfg_mean, 0.99, gen(), explore=True)
+    assert torch.equal(a, b)
+    # 'mean' under the official training selection: mu_0 in evaluation
+    cfg = cem_cfg(action_selection="elite", eval_selection="mean", iterations=3)
+    skill, mean, _ = P.cem_plan(model, torch.zeros(4), None, sched, cfg, 0.99, gen(), explore=False)
+    assert torch.equal(skill, mean[0].clamp(-cfg.clamp, cfg.clamp))
 
 
 def test_stats_shapes_and_elite_count():

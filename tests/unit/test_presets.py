@@ -247,6 +247,7 @@ def test_docs_presets_page_is_up_to_date():
 PAPER_LITERAL = {
     ("cem", "std_schedule"): ("lower_bound", "upper_bound"),
     ("rl", "reward_value_terms"): ("official", "paper"),
+    ("cem", "eval_selection"): ("elite", "mean"),
 }
 
 

@@ -17,7 +17,8 @@ One call, step by step (§4 numbering):
    a_n ~ pi_phi(.|h_n) freshly sampled for every candidate on every evaluation; (c) top-k
    elites; (d) w = softmax(temperature * G_e); (e) weighted mean and std; (f) mu <- m*mu +
    (1-m)*mu'; (g) sigma bounded per ``cfg.std_schedule``.
-5. The returned skill: ``cfg.action_selection`` (Algorithm 2 line 8 or the official elite draw).
+5. The returned skill: ``cfg.action_selection`` in training (Algorithm 2 line 8 or the official
+   elite draw), ``cfg.eval_selection`` in evaluation (an elite, as the official code, or mu_0).
 
 Random draws, in order, all from ``generator`` (drawn on its device, then moved): the N_pi
 policy samples, [N_pi, Z] per step; per iteration the Gaussian noise [n, Z, N_sample] and the
@@ -355,8 +356,10 @@ def cem_plan(
         )
     elites = actions.index_select(-1, elite_idx)  # [n, Z, k] (last iteration)
 
-    # Step 5 (Algorithm 2 line 8 / §4.5).
-    if cfg.action_selection == "gaussian":
+    # Step 5 (Algorithm 2 line 8 / §4.5). Evaluation (explore=False) has no noise and picks by
+    # cfg.eval_selection: the appendix says nothing of it; the official code draws an elite.
+    selection = cfg.action_selection if explore else cfg.eval_selection
+    if selection in ("gaussian", "mean"):
         skill = mean[0]
         if explore:
             skill = skill + std[0] * standard_normal((z_dim,), generator, h0)

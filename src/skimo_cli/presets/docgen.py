@@ -78,6 +78,11 @@ def render() -> str:
         "where the rho-weighted rollout term alone weights it by rho^9 = 1/512; the official form "
         "adds unweighted terms on the encoded ground-truth states, so the success is learnt "
         "about 512x (Q) and 256x (R, whose official weight is halved) more strongly. |",
+        "| `cem.eval_selection` (new field) | `mean` | `elite` | Algorithm 2 is the training-time "
+        "planner (line 8 samples z ~ N(mu, sigma^2)); the appendix does not say how evaluation "
+        "acts. Our plan mean mu_0 was a reading no source states; the official code draws one "
+        "elite by its weight, without noise. On Maze a deterministic mu_0 repeated the same "
+        "failure at the same wall episode after episode (docs/results.md, issue 17). |",
         "",
     ]
     for section in _SECTIONS:

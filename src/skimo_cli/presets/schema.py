@@ -530,6 +530,13 @@ class CEMConfig(_Frozen):
         description="Final skill. 'gaussian' (Algorithm 2 line 8): z ~ N(mu, sigma^2). 'elite' "
         "(official code): first skill of one elite drawn by its softmax weight, plus sigma noise in training.",
     )
+    eval_selection: Literal["elite", "mean"] = Field(
+        default="elite",
+        description="Final skill in evaluation (no exploration noise). The appendix is silent: "
+        "Algorithm 2 is the training-time planner. 'elite' (official code, the default): the "
+        "first skill of one elite drawn by its softmax weight, without noise. 'mean': the plan "
+        "mean mu_0 (our earlier reading, which no source states; paper_literal).",
+    )
     clamp: float = Field(
         default=0.999,
         gt=0,

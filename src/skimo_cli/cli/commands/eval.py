@@ -32,7 +32,11 @@ def eval_(
         help="With --policy prior: overlays on the run's preset, e.g. --preset maze_near.",
     ),
     sets: list[str] = typer.Option(
-        [], "--set", "-s", help="With --policy prior: override one preset field, a.b=value."
+        [],
+        "--set",
+        "-s",
+        help="Override one preset field, a.b=value. With --policy prior any field; on a "
+        "trained agent only how it acts: cem.* (e.g. cem.eval_selection=mean) or rl.use_cem.",
     ),
     data_dir: str | None = typer.Option(
         None,
