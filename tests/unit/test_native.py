@@ -21,6 +21,14 @@ needs_native = pytest.mark.skipif(
 )
 
 
+@pytest.fixture(autouse=True)
+def kernels_under_test(monkeypatch):
+    """These tests check the kernels themselves: the element-wise wrappers take the library
+    wherever it loads (on a host without AVX-512 the product leaves them to PyTorch, see
+    test_elementwise_ops_stay_in_pytorch_without_avx512)."""
+    monkeypatch.setattr(native, "_elementwise", native.library() is not None)
+
+
 @pytest.fixture
 def fresh_native(monkeypatch, tmp_path):
     """A private cache folder and a forgotten library; the process's state comes back after."""
@@ -232,6 +240,36 @@ def test_failed_self_check_disables(fresh_native, monkeypatch):
     monkeypatch.setattr(native, "_self_check", lambda lib: "ELU differs from PyTorch by 1")
     assert native.library() is None
     assert native.status() == "off (self-check failed: ELU differs from PyTorch by 1)"
+
+
+@needs_native
+def test_elementwise_ops_stay_in_pytorch_without_avx512(fresh_native, monkeypatch):
+    """A build without the AVX-512 kernels (plain loops calling libm per value, slower than
+    PyTorch on an AVX2 host): the element-wise wrappers use PyTorch, the KL noise stays
+    native (bit-exact either way); SKIMO_NATIVE=all forces the wrappers onto the library."""
+    real_load = native._bind
+
+    def bind_without_simd(lib):
+        real_load(lib)
+        lib.skimo_simd = lambda: 0
+
+    monkeypatch.setattr(native, "_bind", bind_without_simd)
+    assert native.library() is not None and native.elementwise() is None
+    assert "element-wise ops in PyTorch: no AVX-512 here" in native.status()
+    x = torch.randn(3, 50) * 3
+    assert not native.try_elu_out(x, x.clone())
+    assert torch.allclose(native.elu_(x.clone()), F.elu(x), atol=1e-6)
+    assert native.try_kl_normal(7, torch.empty(64))
+    monkeypatch.setenv(native.ENV_SWITCH, "all")
+    native.reset()
+    assert native.elementwise() is native.library() is not None
+    assert "element-wise" not in native.status()
+    assert native.try_elu_out(x, x.clone())
+    monkeypatch.setattr(native, "_bind", real_load)  # an AVX-512 build keeps them by default
+    monkeypatch.delenv(native.ENV_SWITCH)
+    native.reset()
+    if native.library().skimo_simd():
+        assert native.elementwise() is native.library()
 
 
 @needs_native
@@ -829,7 +867,7 @@ def test_a_library_without_torchs_runtime_runs_on_one_thread(tmp_path):
 def test_compiler_without_openmp_gets_a_one_thread_build(fresh_native, monkeypatch, tmp_path):
     monkeypatch.setenv(native.ENV_CC, str(_compiler_refusing(tmp_path, "noompcc", "-fopenmp")))
     assert native.library() is not None and not native.threaded()
-    assert native.status().endswith("noompcc, -march=native -mprefer-vector-width=512, one thread)")
+    assert "noompcc, -march=native -mprefer-vector-width=512, one thread" in native.status()
     x = torch.randn(1 << 18)
     assert torch.allclose(native.elu_(x.clone()), F.elu(x), rtol=3e-7, atol=1e-7)
     assert len(list(fresh_native.glob("skimo_native-*.so"))) == 1

@@ -61,6 +61,7 @@ ATANH_CLAMP32 = 0.99999994  # float32(0.99999997), the clamp of the MC-KL round 
 _lib: ctypes.CDLL | None = None
 _status: str | None = None  # None: not tried yet
 _threaded = False  # the loaded library splits big kernels over torch's OpenMP threads
+_elementwise = False  # the ELU / LayerNorm-tanh / critic-input wrappers use the library
 # The least work (elements) a threaded kernel splits over the team. An ELU of a [128, 128]
 # matmul output (16 k) ran 2-4 us slower per call split over two threads inside the RL update
 # (half of the freshly written output had to move to the other core's cache), the next sizes
@@ -263,9 +264,10 @@ def _shares_torch_threads(lib: ctypes.CDLL) -> bool:
 
 
 def _load() -> tuple[ctypes.CDLL | None, str]:
-    global _threaded
-    _threaded = False
-    if os.environ.get(ENV_SWITCH, "1").strip() == "0":
+    global _threaded, _elementwise
+    _threaded = _elementwise = False
+    switch = os.environ.get(ENV_SWITCH, "1").strip()
+    if switch == "0":
         return None, f"off ({ENV_SWITCH}=0)"
     cc = _compiler()
     if cc is None:
@@ -291,10 +293,22 @@ def _load() -> tuple[ctypes.CDLL | None, str]:
         return None, f"off (self-check failed: {problem})"
     _threaded = _shares_torch_threads(lib)
     lib.skimo_set_parallel(PARALLEL_MIN_ELEMS if _threaded else 0)
+    # A build without the AVX-512 kernels runs plain C loops that call libm per value: on an
+    # AVX2 host (AMD EPYC) they made a Maze plan 1.5x and an RL update 1.1x slower than
+    # PyTorch's vectorised ops (docs/results.md, issue 17), so there the element-wise wrappers
+    # use PyTorch and only the bit-exact KL noise stays native; SKIMO_NATIVE=all forces them.
+    _elementwise = bool(lib.skimo_simd()) or switch == "all"
     arch = " ".join(f for f in flags[len(_BASE_FLAGS) :] if f not in _OPENMP_FLAGS)
     threads = "torch's threads" if _threaded else "one thread"
     where = "" if path.parent == cache_dir() else f" in {path.parent}"
-    return lib, f"on ({path.name}{where}, {Path(cc).name}, {arch or 'portable flags'}, {threads})"
+    ew = (
+        ""
+        if _elementwise
+        else (f", element-wise ops in PyTorch: no AVX-512 here ({ENV_SWITCH}=all forces them)")
+    )
+    return lib, (
+        f"on ({path.name}{where}, {Path(cc).name}, {arch or 'portable flags'}, {threads}{ew})"
+    )
 
 
 def library() -> ctypes.CDLL | None:
@@ -315,8 +329,15 @@ def status() -> str:
 
 def reset() -> None:
     """Forget the loaded library (tests: re-read the environment on the next call)."""
-    global _lib, _status, _threaded
-    _lib, _status, _threaded = None, None, False
+    global _lib, _status, _threaded, _elementwise
+    _lib, _status, _threaded, _elementwise = None, None, False, False
+
+
+def elementwise() -> ctypes.CDLL | None:
+    """The library when the element-wise wrappers (ELU, LayerNorm + tanh, the critic input)
+    should use it: an AVX-512 build, or ``SKIMO_NATIVE=all``; None otherwise."""
+    lib = library()
+    return lib if _elementwise else None
 
 
 def threaded() -> bool:
@@ -371,7 +392,7 @@ def elu_(x: Tensor, scratch: Tensor | None = None) -> Tensor:
     """ELU (alpha = 1) in place; x: any float tensor (the native kernel: float32 on CPU, <= 3
     dims, last dim contiguous, see _native_size_ok; otherwise PyTorch ops, using ``scratch`` of
     x's shape when given)."""
-    lib, lay = library(), _layout(x)
+    lib, lay = elementwise(), _layout(x)
     if lib is None or lay is None or not _native_size_ok(x.numel()):
         _torch_elu_(x, scratch)
     else:
@@ -411,7 +432,7 @@ def _flat(x: Tensor) -> bool:
 def try_elu_out(x: Tensor, out: Tensor) -> bool:
     """out = ELU(x) with the native kernel when it applies (contiguous float32 CPU tensors of
     one shape; out may be x); False (nothing written) otherwise."""
-    lib = library()
+    lib = elementwise()
     if lib is None or not (_flat(x) and _flat(out)) or x.shape != out.shape:
         return False
     if not _native_size_ok(x.numel()):
@@ -424,7 +445,7 @@ def bias_elu_(y: Tensor, bias: Tensor) -> Tensor:
     """y = ELU(y + bias) in place; y [E, M, n], bias [E, 1, n] (an ensemble layer after its
     bmm): one native pass where it applies (as :func:`try_elu_out`), else add_ and
     :func:`elu_`."""
-    lib = library()
+    lib = elementwise()
     if lib is not None and _flat(y) and _flat(bias) and y.dim() == 3 and _native_size_ok(y.numel()):
         e, m, n = y.shape
         if bias.shape == (e, 1, n):
@@ -436,7 +457,7 @@ def bias_elu_(y: Tensor, bias: Tensor) -> Tensor:
 def try_elu_grad(g: Tensor, out: Tensor, dst: Tensor) -> bool:
     """dst = g * ELU'(x) = g * (1 + min(out, 0)) from the ELU output ``out`` with the native
     kernel when it applies (as :func:`try_elu_out`; dst may be g); False otherwise."""
-    lib = library()
+    lib = elementwise()
     if lib is None or not (_flat(g) and _flat(out) and _flat(dst)):
         return False
     if not g.shape == out.shape == dst.shape or not _native_size_ok(g.numel()):
@@ -449,7 +470,7 @@ def bind_elu_(x: Tensor, scratch: Tensor | None = None) -> Callable[[], None]:
     """A no-argument callable applying :func:`elu_` to the fixed tensor (view) ``x``, with the
     kernel choice and layout resolved once: in a hot loop a call is one ctypes call. The
     callable keeps ``x`` (and ``scratch``) alive."""
-    lib, lay = library(), _layout(x)
+    lib, lay = elementwise(), _layout(x)
     if lib is None or lay is None or not _native_size_ok(x.numel()):
         return partial(_torch_elu_, x, scratch)
     call = partial(lib.skimo_elu, x.data_ptr(), *lay)
@@ -464,7 +485,7 @@ def _torch_ln_tanh(y: Tensor, w: Tensor, b: Tensor, eps: float, out: Tensor) -> 
 
 def try_ln_tanh(y: Tensor, w: Tensor, b: Tensor, eps: float, out: Tensor) -> bool:
     """:func:`ln_tanh_` with the native kernel when it applies; False (nothing written) else."""
-    lib, ly, lo = library(), _layout(y), _layout(out)
+    lib, ly, lo = elementwise(), _layout(y), _layout(out)
     if lib is None or ly is None or lo is None or not _native_size_ok(y.numel()):
         return False
     if (ly[0], ly[2], ly[4]) != (lo[0], lo[2], lo[4]) or w.numel() != ly[0] * ly[2]:
@@ -540,7 +561,7 @@ def try_critic_in_fwd(
     Used whatever torch's thread count: one pass instead of ~10 PyTorch ops, it won on two
     threads even before the kernels had threads (Maze downstream update: 97 vs 103 ms).
     """
-    lib = library()
+    lib = elementwise()
     e, m, u = out.shape
     extra = [t for t in (xhat, rstd) if t is not None]
     if not _critic_in_ok(lib, u, y, bias, lnw, lnb, out, *extra):
@@ -560,7 +581,7 @@ def try_critic_in_bwd(
 ) -> bool:  # fmt: skip
     """Backward of :func:`try_critic_in_fwd`: g, t, xhat [E, M, u], rstd [E, M], lnw [E, u] ->
     gy [M, E*u] (the gradient of y) and dbias, dlnw, dlnb [E, u]. False when not applicable."""
-    lib = library()
+    lib = elementwise()
     e, m, u = g.shape
     if not _critic_in_ok(lib, u, g, t, xhat, rstd, lnw, gy, dbias, dlnw, dlnb):
         return False
