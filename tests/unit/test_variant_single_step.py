@@ -257,7 +257,8 @@ def test_planner_finds_the_optimum_through_the_single_step_model():
         policy=lambda h: TanhNormal(torch.zeros(*h.shape[:-1], 3), torch.ones(*h.shape[:-1], 3)),
         skill_dim=3,
     )
-    cfg = load_preset("maze", []).cem
+    # the plan mean as the evaluation skill (the default draws an elite: test_planner.py)
+    cfg = load_preset("maze", []).cem.model_copy(update={"eval_selection": "mean"})
     # the schedule's end (0.01): sigma may shrink to it under either std_schedule reading
     sched = P.PlanSchedule(horizon=2, std_bound=0.01)
     with CountCalls(world.dynamics) as c:
