@@ -81,8 +81,9 @@ def render() -> str:
         "| `cem.eval_selection` (new field) | `mean` | `elite` | Algorithm 2 is the training-time "
         "planner (line 8 samples z ~ N(mu, sigma^2)); the appendix does not say how evaluation "
         "acts. Our plan mean mu_0 was a reading no source states; the official code draws one "
-        "elite by its weight, without noise. On Maze a deterministic mu_0 repeated the same "
-        "failure at the same wall episode after episode (docs/results.md, issue 17). |",
+        "elite by its weight, without noise. Measured on Maze (docs/results.md, issue 17): the "
+        "same success rate either way (0/4 at 100k, 4/4 at 160k), and mu_0 repeated one failure "
+        "at the same spot episode after episode. |",
         "",
     ]
     for section in _SECTIONS:
