@@ -10,6 +10,7 @@ rl:
   reward_value_terms: official  # §8 #7-8: extra unweighted terms, reward weight x0.5
   actor_objective: h0           # §8 #14: Q at h_0 for all N terms
   warmup_update_burst: true     # §8 #22: extra mini-batches at the first update
+  refit_obs_decoder: false      # logs only: the official code never refits O downstream
 cem:
   init_std: 2.0                 # §8 #9
   warm_start: true              # §8 #10

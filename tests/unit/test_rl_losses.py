@@ -500,14 +500,19 @@ def test_from_pretrained_initialisation(tmp_path):
     assert not torch.equal(
         model.target.encoder.mlp.layers[0].weight, model.world.encoder.mlp.layers[0].weight
     )
-    # What trains: model optimiser = E, D, R, Q; actor optimiser = pi; nothing else.
+    # What trains: model optimiser = E, D, R, Q; actor optimiser = pi; the decoder optimiser
+    # (rl.refit_obs_decoder, logs only) = O; nothing else.
     ids = {k: {id(q) for q in ps} for k, ps in learner.param_sets.items()}
     assert ids["model"] == {id(q) for q in model.world.parameters()}
     assert ids["actor"] == {id(q) for q in learner.policy.parameters()}
-    assert set(ids) == {"model", "actor", "alpha"}
-    frozen = [model.target, model.prior, model.decoder, model.ll_encoder, model.ll_policy]
+    assert ids["decoder"] == {id(q) for q in model.decoder.parameters()}
+    assert set(ids) == {"model", "actor", "alpha", "decoder"}
+    frozen = [model.target, model.prior, model.ll_encoder, model.ll_policy]
     frozen += [model.skill_encoder, learner.frozen]
     assert not any(q.requires_grad for m in frozen for q in m.parameters())
+    off = RLLearner.from_pretrained(ckpt, preset("rl.refit_obs_decoder=false"))
+    assert set(off.param_sets) == {"model", "actor", "alpha"}
+    assert not any(q.requires_grad for q in off.model.decoder.parameters())
 
 
 def test_update_changes_only_what_trains():
@@ -515,15 +520,17 @@ def test_update_changes_only_what_trains():
     learner = RLLearner.from_pretrained(pretrained_payload(p), p)
     m = learner.model
     fixed = {
-        "prior": m.prior, "decoder": m.decoder, "E^L": m.ll_encoder, "pi^L": m.ll_policy,
+        "prior": m.prior, "E^L": m.ll_encoder, "pi^L": m.ll_policy,
         "q": m.skill_encoder, "frozen": learner.frozen,
     }  # fmt: skip
     snaps = {k: snapshot(v) for k, v in fixed.items()}
     world, target, policy = snapshot(m.world), snapshot(m.target), snapshot(learner.policy)
+    decoder = snapshot(m.decoder)
     batch = make_batch(p)
     learner.update(batch, gen(0))
     assert all(same(v, snaps[k]) for k, v in fixed.items())
     assert not same(m.world, world) and not same(learner.policy, policy)
+    assert not same(m.decoder, decoder)  # rl.refit_obs_decoder (logs only)
     assert same(m.target, target)  # target_update_freq = 2: no EMA after the first update
     before_ema = snapshot(m.target)
     learner.update(batch, gen(1))
@@ -540,6 +547,7 @@ def test_actor_step_leaves_the_model_unchanged():
     learner.update(batch, gen(0))  # some trained state, optimiser moments
     model_snap, policy_snap = snapshot(learner.model), snapshot(learner.policy)
     learner.optimizers["model"].zero_grad(set_to_none=True)  # the model step's own grads
+    learner.optimizers["decoder"].zero_grad(set_to_none=True)  # and the decoder refit's
     opt = learner.optimizers["actor"]
     opt.zero_grad(set_to_none=True)
     loss, _ = actor_loss(learner.nets, batch, p.rl, learner.alpha, gen(1))
@@ -683,3 +691,46 @@ def test_frozen_prior_must_be_a_copy_and_batch_shapes_are_checked():
     with pytest.raises(ValueError, match="rewards"):
         learner.update(batch, gen())
     assert math.isfinite(learner.alpha)
+
+
+def test_decoder_refit_changes_nothing_else_and_fits_the_new_encoder():
+    """rl.refit_obs_decoder is for the logs only: with it on or off every other parameter, the
+    optimiser moments and every metric are bit for bit the same; with it on O's NLL on the
+    fine-tuned encodings falls, and a checkpoint without its optimiser (older runs) resumes."""
+    runs = {}
+    for flag in ("true", "false"):
+        p = preset(f"rl.refit_obs_decoder={flag}")
+        learner = RLLearner.from_pretrained(pretrained_payload(p), p)
+        g = gen(3)
+        metrics = [learner.update(make_batch(p, seed=i), g) for i in range(4)]
+        runs[flag] = (learner, metrics)
+    (on, m_on), (off, m_off) = runs["true"], runs["false"]
+    for a, b in zip(m_on, m_off, strict=True):
+        assert "decoder/nll" in a and "decoder/nll" not in b
+        assert {k: v for k, v in a.items() if "decoder" not in k} == b
+    for name in ("world", "target"):
+        for x, y in zip(getattr(on.model, name).parameters(), getattr(off.model, name).parameters(), strict=True):
+            assert torch.equal(x, y)
+    for x, y in zip(on.policy.parameters(), off.policy.parameters(), strict=True):
+        assert torch.equal(x, y)
+    assert not same(on.model.decoder, snapshot(off.model.decoder))
+
+    # The refit lowers the reconstruction NLL of O(sg(E_psi(s))) on a fixed batch.
+    p = preset()
+    learner = RLLearner.from_pretrained(pretrained_payload(p), p)
+    batch = make_batch(p, batch_size=16)
+    nll = [learner.update(batch, gen(i))["decoder/nll"] for i in range(30)]
+    assert nll[-1] < nll[0] - 0.5
+
+    # An older checkpoint (no decoder optimiser) loads; the refit starts from fresh moments.
+    state = copy.deepcopy(learner.state_dict())
+    del state["optimizers"]["decoder"]
+    again = RLLearner.from_pretrained(pretrained_payload(p), p)
+    again.load_state_dict(state)
+    assert again.num_updates == learner.num_updates
+    again.update(batch, gen(99))
+    # ... and a refit checkpoint loads into a learner without the refit.
+    plain = preset("rl.refit_obs_decoder=false")
+    bare = RLLearner.from_pretrained(pretrained_payload(plain), plain)
+    bare.load_state_dict(learner.state_dict())
+    assert set(bare.optimizers) == {"model", "actor", "alpha"}

@@ -278,7 +278,7 @@ def test_update_changes_Q_pi_and_E_psi_only():
     learner = RLLearner.from_pretrained(pretrained_payload(p), p)
     m = learner.model
     fixed = {
-        "D": m.world.dynamics, "R": m.world.reward, "prior": m.prior, "decoder": m.decoder,
+        "D": m.world.dynamics, "R": m.world.reward, "prior": m.prior,
         "E^L": m.ll_encoder, "pi^L": m.ll_policy, "q": m.skill_encoder, "frozen": learner.frozen,
         "target": m.target,
     }  # fmt: skip

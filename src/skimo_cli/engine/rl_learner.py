@@ -8,8 +8,12 @@ Initialisation from a pre-training checkpoint (:meth:`RLLearner.from_pretrained`
 * p_frozen = frozen copies of the pretrained E_psi and p_theta (:class:`FrozenPrior`), never
   optimised, always evaluated under no-grad;
 * frozen in RL (requires_grad off, in no optimiser): E^L, pi^L, q, the pretrained p_theta and
-  the decoder O (O gets no gradient in RL: there is no reconstruction loss). With
-  ``model.low_level_encoder: shared`` E^L *is* E_psi and trains with the model.
+  the decoder O (no loss of Eq. 6/7 reads O). With ``model.low_level_encoder: shared`` E^L *is*
+  E_psi and trains with the model.
+* ``rl.refit_obs_decoder`` (logs only): O gets its own optimiser and one step per update on the
+  reconstruction NLL of O(sg(h_t)) for the batch's states, so the imagined states the logs
+  decode follow the fine-tuned E_psi. Nothing the agent learns or acts with reads O, and sg(h)
+  keeps its gradient out of E_psi: every other parameter and metric is the same with it off.
 
 Optimisers (Adam, eps ``pretrain.adam_eps``, no weight decay, the grad norm of each
 optimiser's own parameters clipped to ``pretrain.grad_clip``, each zeroing only its own
@@ -21,6 +25,7 @@ optimiser   parameters                                  loss
 ``model``   E_psi, D, R, Q (R, Q only if freeze_model)  Eq. 6 (``model_loss``)
 ``actor``   pi_phi                                      Eq. 7 (``actor_loss``)
 ``alpha``   log alpha (only if alpha_lr > 0)            §3.4 (``alpha_loss``)
+``decoder`` O (only with refit_obs_decoder)             -log O(s | sg(h)), logs only
 ==========  ==========================================  =========================
 
 ``update(batch, generator)``: encode the batch once; model step; actor step on the *pre-step*
@@ -221,6 +226,10 @@ class RLLearner:
                 "actor": list(self.policy.parameters()),
             }
         lrs = {"model": cfg.model_lr, "actor": cfg.actor_lr}
+        if cfg.refit_obs_decoder:  # logs only (module docstring): O's own optimiser
+            model.decoder.requires_grad_(True)
+            self.param_sets["decoder"] = list(model.decoder.parameters())
+            lrs["decoder"] = cfg.model_lr
         self.log_alpha: nn.Parameter | None = None
         if cfg.alpha_lr > 0 and cfg.target_divergence is not None:
             if cfg.alpha <= 0:
@@ -316,6 +325,14 @@ class RLLearner:
             self._step("alpha")
             out["alpha/loss"] = float(al_metrics["alpha/loss"])
 
+        if "decoder" in self.optimizers:  # logs only: O follows E_psi (sg(h): no gradient to E)
+            self.optimizers["decoder"].zero_grad(set_to_none=True)
+            target = latents.obs if latents.obs is not None else self.model.preprocess(batch["obs"])
+            nll = -self.model.decoder.log_prob(latents.h.detach(), target).mean()
+            nll.backward()
+            out["grad_norm/decoder"] = self._step("decoder")
+            out["decoder/nll"] = float(nll.detach())
+
         self.num_updates += 1
         if self.num_updates % cfg.target_update_freq == 0:
             self.model.soft_update_target(cfg.target_tau)
@@ -335,8 +352,20 @@ class RLLearner:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Inverse of :meth:`state_dict` (strict: same architecture and optimiser layout)."""
-        if set(state["optimizers"]) != set(self.optimizers):
+        """Inverse of :meth:`state_dict` (strict: same architecture and optimiser layout).
+
+        A checkpoint written before ``rl.refit_obs_decoder`` existed has no ``decoder``
+        optimiser: the refit then starts with fresh Adam moments (it affects the logs only);
+        one written with the refit loads into a learner without it (the moments are dropped).
+        """
+        optimizers = dict(state["optimizers"])
+        if "decoder" in self.optimizers:
+            optimizers.setdefault("decoder", None)
+        else:
+            optimizers.pop("decoder", None)
+        state = {**state, "optimizers": optimizers}
+        saved = set(optimizers)
+        if saved != set(self.optimizers):
             raise ValueError(
                 f"optimiser layout {sorted(state['optimizers'])} does not match "
                 f"{sorted(self.optimizers)} (rl.alpha_lr / rl.target_divergence differ?)"
@@ -345,7 +374,8 @@ class RLLearner:
         self.policy.load_state_dict(state["policy"])
         self.frozen.load_state_dict(state["frozen_prior"])
         for k, opt in self.optimizers.items():
-            opt.load_state_dict(state["optimizers"][k])
+            if state["optimizers"][k] is not None:
+                opt.load_state_dict(state["optimizers"][k])
         if self.log_alpha is not None:
             with torch.no_grad():
                 self.log_alpha.copy_(state["log_alpha"])

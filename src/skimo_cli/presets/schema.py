@@ -423,6 +423,15 @@ class RLConfig(_Frozen):
         description="At the first update after warm-up, do warmup_steps*minibatches/env_steps_per_update "
         "extra mini-batches. Paper: no. Official code: yes (algorithm.md §5).",
     )
+    refit_obs_decoder: bool = Field(
+        default=True,
+        description="Logs only: keep the observation decoder O fitted to the fine-tuned encoder, one "
+        "Adam step per update on the Gaussian NLL of O(sg(E_psi(s))) for the batch's states (its own "
+        "optimiser; nothing else sees O, so learning and acting are unchanged bit for bit). Without "
+        "it O stays the pre-trained one while E_psi moves, and the imagined states decoded for "
+        "the MCAP logs drift off (Maze: 63 cells off at 10k steps after warm-up). Neither the paper "
+        "nor the official code refits O (official: false).",
+    )
     total_steps: int = Field(
         default=2_000_000, gt=0, description="Downstream env steps (appendix C.1: 2M)."
     )
