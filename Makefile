@@ -55,8 +55,8 @@ test-all: ## Every test
 	$(PY) -m pytest -q
 
 lint: ## ruff lint + format check
-	$(VENV)/bin/ruff check src tests benchmarks
-	$(VENV)/bin/ruff format --check src tests benchmarks
+	$(VENV)/bin/ruff check src tests benchmarks docs/analysis
+	$(VENV)/bin/ruff format --check src tests benchmarks docs/analysis
 
 format:
 	$(VENV)/bin/ruff format src tests benchmarks

@@ -709,7 +709,9 @@ def test_decoder_refit_changes_nothing_else_and_fits_the_new_encoder():
         assert "decoder/nll" in a and "decoder/nll" not in b
         assert {k: v for k, v in a.items() if "decoder" not in k} == b
     for name in ("world", "target"):
-        for x, y in zip(getattr(on.model, name).parameters(), getattr(off.model, name).parameters(), strict=True):
+        for x, y in zip(
+            getattr(on.model, name).parameters(), getattr(off.model, name).parameters(), strict=True
+        ):
             assert torch.equal(x, y)
     for x, y in zip(on.policy.parameters(), off.policy.parameters(), strict=True):
         assert torch.equal(x, y)
