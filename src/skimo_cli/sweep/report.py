@@ -232,7 +232,12 @@ def _mean_std(xs: list[float]) -> tuple[float, float, int]:
 
 
 def curves(group: GroupData, series: str) -> list[tuple[float, float, float, int]]:
-    """(step, mean, std, n) over the group's seeds on a common grid of env steps."""
+    """(step, mean, std, n) over the group's seeds on a common grid of env steps.
+
+    A finished run's last value holds to the group's last step: seeds of the same budget end
+    a few hundred steps apart (at an episode end), and the tail must not become the mean of
+    whichever seed ran longest. An unfinished run stops at its last step (n drops there).
+    """
     per_run = []
     for r in group.runs:
         if series == "train":
@@ -242,10 +247,11 @@ def curves(group: GroupData, series: str) -> list[tuple[float, float, float, int
         else:
             pts = list(r.evals)
         if pts:
-            per_run.append((pts, r.last_step))
+            per_run.append((pts, r.last_step, r.finished))
     if not per_run:
         return []
-    top = max(last for _, last in per_run)
+    top = max(last for _, last, _ in per_run)
+    per_run = [(pts, top if done else last) for pts, last, done in per_run]
     first = min(p[0][0] for p, _ in per_run)
     n = GRID_POINTS
     grid = sorted(
