@@ -715,6 +715,11 @@ def test_decoder_refit_changes_nothing_else_and_fits_the_new_encoder():
             assert torch.equal(x, y)
     for x, y in zip(on.policy.parameters(), off.policy.parameters(), strict=True):
         assert torch.equal(x, y)
+    for name in ("model", "actor", "alpha"):  # the optimiser moments too
+        s_on, s_off = on.optimizers[name].state_dict(), off.optimizers[name].state_dict()
+        for k, st in s_on["state"].items():
+            for key, t in st.items():
+                assert torch.equal(torch.as_tensor(t), torch.as_tensor(s_off["state"][k][key]))
     assert not same(on.model.decoder, snapshot(off.model.decoder))
 
     # The refit lowers the reconstruction NLL of O(sg(E_psi(s))) on a fixed batch.

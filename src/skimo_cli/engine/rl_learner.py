@@ -327,8 +327,8 @@ class RLLearner:
 
         if "decoder" in self.optimizers:  # logs only: O follows E_psi (sg(h): no gradient to E)
             self.optimizers["decoder"].zero_grad(set_to_none=True)
-            target = latents.obs if latents.obs is not None else self.model.preprocess(batch["obs"])
-            nll = -self.model.decoder.log_prob(latents.h.detach(), target).mean()
+            assert latents.obs is not None  # encode_batch keeps preprocess(s), O's target
+            nll = -self.model.decoder.log_prob(latents.h.detach(), latents.obs).mean()
             nll.backward()
             out["grad_norm/decoder"] = self._step("decoder")
             out["decoder/nll"] = float(nll.detach())
