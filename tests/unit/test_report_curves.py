@@ -39,3 +39,29 @@ def test_an_unfinished_seed_stops_at_its_last_step():
     assert pts[-1][0] == 2000 and pts[-1][3] == 1  # only the finished seed after 1,000
     assert max(n for _, _, _, n in pts) == 2
     assert all(n == 1 for step, _, _, n in pts if step > 1000)
+
+
+def test_an_archived_run_with_gzipped_metrics_is_read_like_a_live_one(tmp_path):
+    """docs/runs/ keeps study runs as config + manifest + summary + metrics.jsonl.gz."""
+    import gzip
+    import json
+
+    from skimo_cli.sweep.report import load_run
+
+    records = [
+        {"step": 900, "phase": "episode", "episode": 1, "score": 0.0, "success": False},
+        {"step": 1000, "phase": "train", "model/loss": 1.5},
+        {"step": 1800, "phase": "episode", "episode": 2, "score": 1.0, "success": True},
+        {"step": 2000, "phase": "eval", "eval/score": 0.5},
+    ]
+    text = "".join(json.dumps(r) + "\n" for r in records)
+    live, archived = tmp_path / "live", tmp_path / "archived"
+    for d in (live, archived):
+        d.mkdir()
+        (d / "config.yaml").write_text("seed: 3\n")
+        (d / "manifest.json").write_text(json.dumps({"command": "train --preset maze"}))
+    (live / "metrics.jsonl").write_text(text)
+    (archived / "metrics.jsonl.gz").write_bytes(gzip.compress(text.encode()))
+    a, b = load_run(live), load_run(archived)
+    assert b.episodes == [(900, 0.0), (1800, 1.0)] and b.evals == [(2000, 0.5)]
+    assert (a.episodes, a.evals, a.seed) == (b.episodes, b.evals, b.seed) == (a.episodes, a.evals, 3)

@@ -8,6 +8,7 @@ so a resumed run's file is identical to an uninterrupted run's.
 
 from __future__ import annotations
 
+import gzip
 import json
 import math
 import os
@@ -17,6 +18,7 @@ from typing import Any
 from skimo_cli.fsutil import atomic_write_text
 
 METRICS_FILE = "metrics.jsonl"
+ARCHIVED_METRICS_FILE = "metrics.jsonl.gz"  # an archived run (docs/runs/): read-only
 
 
 def _clean(v: Any) -> Any:
@@ -64,11 +66,21 @@ class MetricsWriter:
 
 
 def read_metrics(run: Path) -> list[dict[str, Any]]:
+    """The run's records; a run archived without checkpoints may keep ``metrics.jsonl.gz``.
+
+    docs/runs/ holds such archives of the study runs (config, manifest, summary and the
+    gzipped metrics), so ``skimo report docs/runs/...`` redraws their figures.
+    """
     path = Path(run) / METRICS_FILE
-    if not path.exists():
+    archived = path.with_name(ARCHIVED_METRICS_FILE)
+    if path.exists():
+        text = path.read_text(encoding="utf-8")
+    elif archived.exists():
+        text = gzip.decompress(archived.read_bytes()).decode("utf-8")
+    else:
         return []
     out = []
-    for line in path.read_text(encoding="utf-8").splitlines():
+    for line in text.splitlines():
         try:
             out.append(json.loads(line))
         except json.JSONDecodeError:
