@@ -94,6 +94,22 @@ def test_pretrain_train_eval(tmp_path, pretrained):
     assert all(e["length"] == 100 for e in report["per_episode"])
 
 
+def test_warmup_burst_makes_up_the_skipped_updates_once(tmp_path, pretrained):
+    """rl.warmup_update_burst (default, official code): the first round after warm-up adds
+    warmup_steps * minibatches / env_steps_per_update updates (here 100 * 2 / 100 = 2); later
+    rounds are ordinary. paper_literal turns it off."""
+    on = json.loads(_train(tmp_path / "on", pretrained).stdout)["runs"][0]
+    off = json.loads(
+        _train(tmp_path / "off", pretrained, "--set", "rl.warmup_update_burst=false").stdout
+    )["runs"][0]
+    first = [
+        [m["updates"] for m in read_metrics(r["run"]) if m["phase"] == "update"] for r in (on, off)
+    ]
+    assert first[0][0] == 4 and first[1][0] == 2  # debug: 2 mini-batches per round
+    assert np.diff(first[0]).tolist() == np.diff(first[1]).tolist()  # then the same rounds
+    assert on["updates"] - off["updates"] == 2
+
+
 def test_same_seed_same_run_and_resume(tmp_path, pretrained):
     a = json.loads(_train(tmp_path / "a", pretrained).stdout)["runs"][0]
     b = json.loads(_train(tmp_path / "b", pretrained).stdout)["runs"][0]

@@ -248,6 +248,7 @@ PAPER_LITERAL = {
     ("cem", "std_schedule"): ("lower_bound", "upper_bound"),
     ("rl", "reward_value_terms"): ("official", "paper"),
     ("cem", "eval_selection"): ("elite", "mean"),
+    ("rl", "warmup_update_burst"): (True, False),
 }
 
 

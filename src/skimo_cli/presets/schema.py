@@ -419,9 +419,13 @@ class RLConfig(_Frozen):
         "prior_reg_critic: true (-alpha KL(pi || prior) in the TD target).",
     )
     warmup_update_burst: bool = Field(
-        default=False,
+        default=True,
         description="At the first update after warm-up, do warmup_steps*minibatches/env_steps_per_update "
-        "extra mini-batches. Paper: no. Official code: yes (algorithm.md §5).",
+        "extra mini-batches (Maze: 1,000), the updates the warm-up skipped. The appendix does not "
+        "say: Algorithm 3 updates after every skill and has no warm-up, Table 2 gives the warm-up "
+        "and the update rate only. Official code (and TD-MPC): yes (algorithm.md §5, §8 #22), "
+        "so the default since issue 17; paper_literal: false (no make-up updates, our earlier "
+        "reading).",
     )
     refit_obs_decoder: bool = Field(
         default=True,
