@@ -2,7 +2,7 @@
 (docs/results.md, issue 17, "The data decide it"):
 
     python docs/analysis/offline_critic.py LEARNER_CKPT REPLAY_CKPT --updates 1000 \
-        [--drop-near X Y --drop-min 20] [--every 250] [--seed 0]
+        [--drop-near X Y --drop-min 20] [--every 250] [--seed 0] [--set rl.FIELD=VALUE ...]
 
 The learner (model, policy, optimiser moments, alpha) comes from LEARNER_CKPT, the replay
 from REPLAY_CKPT (both ``skimo train`` checkpoints of the same preset). Each update is the
@@ -11,6 +11,8 @@ no environment steps, no new data. Every ``--every`` updates it prints, at the s
 the replay's successful episodes began their last skill, min Q for the executed skills, for the
 task policy's and for uniform skills, and the value at rest near the goal. ``--drop-near``
 removes the episodes with at least ``--drop-min`` states within half a cell of (X, Y).
+``--set rl.FIELD=VALUE`` changes a field of the learner's RL config for the offline updates
+(e.g. ``rl.actor_objective=h0``), so one learner can be compared under two readings.
 
 An analysis script (not part of the package, no tests); it changes no file.
 """
@@ -41,9 +43,19 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--drop-near", type=float, nargs=2, default=None, metavar=("X", "Y"))
     ap.add_argument("--drop-min", type=int, default=20)
+    ap.add_argument("--set", action="append", default=[], metavar="rl.FIELD=VALUE")
     args = ap.parse_args()
     torch.set_num_threads(1)
     learner, _, preset = load(args.learner)
+    for item in args.set:
+        key, _, value = item.partition("=")
+        field = key.removeprefix("rl.")
+        if not key.startswith("rl.") or field not in type(learner.cfg).model_fields:
+            raise SystemExit(f"--set {item}: expected rl.FIELD=VALUE with an RL config field")
+        kind = type(getattr(learner.cfg, field))
+        typed = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
+        learner.cfg = learner.cfg.model_copy(update={field: typed})
+        print(f"rl.{field} = {typed!r}")
     _, rck, _ = load(args.replay)
     full = EpisodeReplay(preset.env.obs_dim, preset.model.skill_dim, int(rck["replay"]["capacity"]))
     full.load_state_dict(rck["replay"])
