@@ -52,10 +52,13 @@ def main() -> None:
         field = key.removeprefix("rl.")
         if not key.startswith("rl.") or field not in type(learner.cfg).model_fields:
             raise SystemExit(f"--set {item}: expected rl.FIELD=VALUE with an RL config field")
-        kind = type(getattr(learner.cfg, field))
-        typed = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
-        learner.cfg = learner.cfg.model_copy(update={field: typed})
-        print(f"rl.{field} = {typed!r}")
+        try:  # the schema parses and checks the value (bools, literals, bounds)
+            learner.cfg = type(learner.cfg).model_validate(
+                {**learner.cfg.model_dump(), field: value}
+            )
+        except ValueError as err:
+            raise SystemExit(f"--set {item}: {err.errors()[0]['msg']}") from None
+        print(f"rl.{field} = {getattr(learner.cfg, field)!r}")
     _, rck, _ = load(args.replay)
     full = EpisodeReplay(preset.env.obs_dim, preset.model.skill_dim, int(rck["replay"]["capacity"]))
     full.load_state_dict(rck["replay"])
