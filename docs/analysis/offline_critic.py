@@ -29,6 +29,8 @@ import torch
 
 from skimo_cli.engine.replay import EpisodeReplay
 from skimo_cli.envs.maze import in_wall
+from skimo_cli.errors import PresetError
+from skimo_cli.presets.loader import apply_sets, preset_from_dict, preset_to_dict
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from maze_critic import load  # noqa: E402  (docs/analysis/maze_critic.py, beside this file)
@@ -47,18 +49,19 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     learner, _, preset = load(args.learner)
-    for item in args.set:
-        key, _, value = item.partition("=")
-        field = key.removeprefix("rl.")
-        if not key.startswith("rl.") or field not in type(learner.cfg).model_fields:
-            raise SystemExit(f"--set {item}: expected rl.FIELD=VALUE with an RL config field")
-        try:  # the schema parses and checks the value (bools, literals, bounds)
-            learner.cfg = type(learner.cfg).model_validate(
-                {**learner.cfg.model_dump(), field: value}
-            )
-        except ValueError as err:
-            raise SystemExit(f"--set {item}: {err.errors()[0]['msg']}") from None
-        print(f"rl.{field} = {getattr(learner.cfg, field)!r}")
+    if args.set:  # the CLI's own --set parsing and schema checks, on the RL section only
+        bad = [item for item in args.set if not item.strip().startswith("rl.")]
+        if bad:
+            raise SystemExit(f"--set {bad[0]}: expected rl.FIELD=VALUE (an RL config field)")
+        try:
+            learner.cfg = preset_from_dict(
+                apply_sets(preset_to_dict(preset), args.set), source="--set"
+            ).rl
+        except PresetError as err:
+            raise SystemExit(str(err).splitlines()[-1]) from None
+        for item in args.set:
+            field = item.strip()[3:].partition("=")[0].strip()
+            print(f"rl.{field} = {getattr(learner.cfg, field)!r}")
     _, rck, _ = load(args.replay)
     full = EpisodeReplay(preset.env.obs_dim, preset.model.skill_dim, int(rck["replay"]["capacity"]))
     full.load_state_dict(rck["replay"])

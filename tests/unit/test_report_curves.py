@@ -64,4 +64,6 @@ def test_an_archived_run_with_gzipped_metrics_is_read_like_a_live_one(tmp_path):
     (archived / "metrics.jsonl.gz").write_bytes(gzip.compress(text.encode()))
     a, b = load_run(live), load_run(archived)
     assert b.episodes == [(900, 0.0), (1800, 1.0)] and b.evals == [(2000, 0.5)]
-    assert (a.episodes, a.evals, a.seed) == (b.episodes, b.evals, b.seed) == (a.episodes, a.evals, 3)
+    assert (
+        (a.episodes, a.evals, a.seed) == (b.episodes, b.evals, b.seed) == (a.episodes, a.evals, 3)
+    )
