@@ -234,6 +234,12 @@ def pretrain(
     if seed is not None and seed < 0:
         raise UsageError(f"--seed must be >= 0 (got {seed})")
     check_device_name(device)
+    if resume is not None and Path(resume).suffix == ".safetensors":
+        return _pretrain_from_skill_file(
+            Path(resume).expanduser(), presets=presets, sets=sets, steps=steps, seed=seed,
+            device=device, data_dir=data_dir, runs_dir=runs_dir, argv=argv, hooks=hooks,
+            on_start=on_start,
+        )  # fmt: skip
     if resume is None:  # bad presets and a missing dataset fail before torch loads
         extra_sets = list(sets)
         if seed is not None:
@@ -297,6 +303,93 @@ def pretrain(
     summary["plot"] = str(png) if png.exists() else None
     if resume is not None:
         summary["resume_changes"] = {k: list(v) for k, v in changed.items()}
+    return summary
+
+
+def _pretrain_from_skill_file(
+    file: Path,
+    *,
+    presets: list[str],
+    sets: list[str],
+    steps: int | None,
+    seed: int | None,
+    device: str,
+    data_dir: str | None,
+    runs_dir: str | None,
+    argv: list[str] | None,
+    hooks: Any,
+    on_start: Callable[[Path, Any], None] | None,
+) -> dict[str, Any]:
+    """``skimo pretrain --resume FILE.safetensors``: a new run that continues the pre-training a
+    skill file with optimiser state holds, counting on from its step, on the same dataset
+    (found under ``data_dir`` and checked by sha256). Its losses are those a ``--resume`` of the
+    original run would write (same model, optimisers, generators and accumulator)."""
+    import contextlib
+    import shutil
+
+    from skimo_cli.data.formats import load_dataset, resolve_dataset_path
+    from skimo_cli.engine.device import resolve_device
+    from skimo_cli.engine.skillfile import load_skill_file
+    from skimo_cli.errors import CheckpointError
+    from skimo_cli.fsutil import sha256_file
+    from skimo_cli.paths import runs_root
+    from skimo_cli.presets import preset_from_dict
+    from skimo_cli.runlog.lock import dir_lock
+    from skimo_cli.runlog.resume import resume_preset
+    from skimo_cli.runlog.rundir import create_run_dir
+
+    payload = load_skill_file(file, need_optimizer=True)  # refused in one line before anything
+    own = preset_from_dict(payload["preset"], source=str(file))
+    if seed is not None and seed != own.seed:
+        raise CheckpointError(
+            f"--seed {seed} differs from the skill file's seed {own.seed}; drop --seed to continue it"
+        )
+    preset, changed = resume_preset(
+        own, "pretrain", run=file, presets=presets, sets=sets, steps=steps
+    )
+    ds_path = _absolute(resolve_dataset_path(preset.env.dataset, data_dir))
+    ds = load_dataset(ds_path)
+    want, got = payload.get("dataset_sha256"), ds.manifest.get("data_sha256")
+    if want and got != want:
+        raise CheckpointError(
+            f"{ds_path}: dataset sha256 {str(got)[:12]}…, but {file.name} was pre-trained on "
+            f"{want[:12]}…; pass --data-dir with the data root that holds that dataset "
+            f"(`skimo data fetch {preset.env.dataset} --source generate` makes the generated one again)"
+        )
+    if int(payload["step"]) >= preset.pretrain.steps:
+        raise UsageError(
+            f"{file.name} is at step {payload['step']:,}, not before pretrain.steps "
+            f"{preset.pretrain.steps:,}; give --steps larger than {payload['step']}"
+        )
+    dev = resolve_device(device)
+    from skimo_cli.engine.loops.pretrain import PretrainRun, check_dataset
+
+    check_dataset(preset, ds)
+    dataset = {"name": preset.env.dataset, "path": str(ds_path), "sha256": got}
+    origin = {"skill_file": str(_absolute(file)), "sha256": sha256_file(file),
+              "step": int(payload["step"]), "updates": int(payload["state"]["num_updates"]),
+              "source": payload.get("source"),
+              "changed": {k: list(v) for k, v in changed.items()}}  # fmt: skip
+    run = create_run_dir(
+        runs_root(runs_dir), preset, "pretrain", seed=preset.seed, device=str(dev), argv=argv,
+        extra={"dataset": dataset, "resumed_from": origin},
+    )  # fmt: skip
+    with contextlib.ExitStack() as stack:
+        try:
+            stack.enter_context(dir_lock(run, "skimo pretrain"))
+            job = PretrainRun(preset, ds, run, device=dev, seed=preset.seed)
+            job.restore_from_skill_file(payload)
+        except BaseException:
+            shutil.rmtree(run, ignore_errors=True)  # nothing was trained: leave nothing behind
+            raise
+        if on_start is not None:
+            on_start(run, job)
+        summary = job.run_until(preset.pretrain.steps, hooks)
+    summary.update(run=str(run), preset=preset.name, device=str(dev), resumed_from=str(file))
+    summary["mcap"] = sorted(str(p) for p in (run / "logs").glob("*.mcap"))
+    png = run / "plots" / "real_vs_imagined.png"
+    summary["plot"] = str(png) if png.exists() else None
+    summary["resume_changes"] = {k: list(v) for k, v in changed.items()}
     return summary
 
 
@@ -494,6 +587,143 @@ def pretrain_import(
 
 
 # ----------------------------------------------------------------------------- train / eval
+def _last_validation(run: Path, step: int) -> dict[str, float]:
+    """The newest ``val`` metrics line of ``run`` at or before ``step`` (``{}`` if none)."""
+    from skimo_cli.runlog.metrics import read_metrics
+
+    best: dict[str, Any] = {}
+    for rec in read_metrics(run):
+        if rec.get("phase") == "val" and int(rec.get("step", -1)) <= step:
+            best = rec
+    return {
+        k: float(v) for k, v in best.items() if k not in ("phase",) and isinstance(v, (int, float))
+    }
+
+
+def pretrain_export(
+    target: str, *, out: str, with_optimizer: bool = False, force: bool = False
+) -> dict[str, Any]:
+    """``skimo pretrain export``: a pre-training run, checkpoint or skill file -> a skill file.
+
+    The file holds every network's weights, the resolved preset, the dataset sha256, the step
+    and update count and the last validation figures (``engine.skillfile``); with
+    ``with_optimizer`` also the optimiser states, random generators and metrics accumulator, so
+    ``skimo pretrain --resume FILE`` continues the pre-training elsewhere.
+    """
+    import json as _json
+
+    from skimo_cli.engine.checkpoint import load_checkpoint
+    from skimo_cli.engine.skillfile import SUFFIX, export_skill_file
+    from skimo_cli.errors import CheckpointError
+    from skimo_cli.fsutil import sha256_file
+
+    dest = Path(out).expanduser()
+    if dest.suffix != SUFFIX:
+        raise UsageError(f"--out {dest}: a skill file's name ends in {SUFFIX} (e.g. maze{SUFFIX})")
+    if dest.exists() and not force:
+        raise UsageError(f"--out {dest} exists; pass --force to replace it")
+    if not Path(target).expanduser().exists():
+        raise CheckpointError(
+            f"{Path(target).expanduser()} does not exist (give a pre-training run directory, one "
+            "of its checkpoint .pt files or a skill file)"
+        )
+    ckpt = load_checkpoint(Path(target), kind="pretrain")
+    file = Path(ckpt["path"])
+    if ckpt.get("skill_file"):
+        if with_optimizer and not ckpt.get("with_optimizer"):
+            raise CheckpointError(
+                f"{file}: holds weights only, so --with-optimizer cannot be given; export the "
+                "run it came from instead"
+            )
+        validation = dict(ckpt.get("validation") or {})
+        source = dict(ckpt.get("source") or {})
+    else:
+        run = file.parent.parent if file.parent.name == "checkpoints" else file.parent
+        validation = _last_validation(run, int(ckpt["step"]))
+        manifest: dict[str, Any] = {}
+        if (run / "manifest.json").is_file():
+            try:
+                manifest = _json.loads((run / "manifest.json").read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                manifest = {}
+        source = {
+            "run": run.name,
+            "checkpoint": file.name,
+            "checkpoint_sha256": sha256_file(file),
+            "argv": manifest.get("argv"),
+            "dataset": manifest.get("dataset"),
+            "resumed_from": manifest.get("resumed_from"),
+            "host": (manifest.get("host") or {}).get("platform"),
+        }
+    result = export_skill_file(
+        ckpt, dest, with_optimizer=with_optimizer, validation=validation, source=source
+    )
+    result.update(
+        source=str(file), preset=ckpt["preset"].get("name"),
+        overlays=list(ckpt["preset"].get("overlays") or []),
+        dataset_sha256=ckpt.get("dataset_sha256"), validation=validation,
+    )  # fmt: skip
+    return result
+
+
+SHIPPED_INDEX = "index.json"
+
+
+def shipped_dir() -> Path:
+    """The folder of the pre-trained skill files that ship with skimo (``skimo_cli/skills``)."""
+    return Path(__file__).resolve().parent / "skills"
+
+
+def shipped_skills() -> dict[str, Any]:
+    """``skimo pretrain shipped``: the skill files the package carries, with how each was made.
+
+    Each entry of ``skills/index.json`` is checked against its file (present, sha256); an entry
+    whose file is missing or altered is listed with ``ok: false`` and never used.
+    """
+    import json as _json
+
+    from skimo_cli.fsutil import sha256_file
+
+    folder = shipped_dir()
+    index_file = folder / SHIPPED_INDEX
+    entries: list[dict[str, Any]] = []
+    if index_file.is_file():
+        index = _json.loads(index_file.read_text(encoding="utf-8"))
+        for name, entry in index.get("skills", {}).items():
+            path = folder / entry["file"]
+            ok, why = True, ""
+            if not path.is_file():
+                ok, why = False, "file missing"
+            elif entry.get("sha256") and sha256_file(path) != entry["sha256"]:
+                ok, why = False, "sha256 differs from the index"
+            entries.append({"name": name, "path": str(path), "ok": ok, "problem": why, **entry})
+    return {"folder": str(folder), "skills": entries}
+
+
+def shipped_skill_for(preset: Any) -> Path | None:
+    """The first sound shipped skill file whose recorded preset fits ``preset`` (model fields,
+    environment dimensions and dataset, as for any pre-training), else None."""
+    from skimo_cli.presets.compare import pretrained_mismatch
+
+    ours = preset.model_dump(mode="json")
+    for entry in shipped_skills()["skills"]:
+        if not entry["ok"] or entry.get("env") not in (None, preset.env.dataset):
+            continue
+        theirs = entry.get("preset")
+        if isinstance(theirs, dict) and not pretrained_mismatch(
+            _as_schema_dict(theirs, entry["path"]), ours
+        ):
+            return Path(entry["path"])
+    return None
+
+
+def is_shipped(path: Path) -> bool:
+    try:
+        return Path(path).resolve().parent == shipped_dir()
+    except OSError:
+        return False
+
+
 def _as_schema_dict(data: dict[str, Any], source: str) -> dict[str, Any]:
     """A recorded preset through today's schema (a field added since gets its default); the raw
     dict when it no longer validates (the mismatch message then names the fields)."""
@@ -610,6 +840,8 @@ def _train_one(
     source = Path(payload["path"])
     record = {"path": str(source), "sha256": sha256_file(source),
               "copy": f"{PRETRAINED_COPY}/{source.name}"}  # fmt: skip
+    if is_shipped(source):  # the skills skimo ships (no pre-training run on this machine)
+        record["shipped"] = source.stem
     run = create_run_dir(
         runs_root(runs_dir), preset, f"train-seed{seed}", seed=seed, device=str(dev), argv=argv,
         extra={"pretrained": str(source), "pretrained_checkpoint": record},
@@ -752,11 +984,18 @@ def train(
         extra.append(f"rl.total_steps={steps}")
     preset = _resolve_preset(presets, extra)
     require_env(preset, "skimo train")  # an optional simulator (CALVIN): fail at once
-    pre = (
-        _absolute(Path(pretrained))
-        if pretrained
-        else find_pretrained(preset.name, runs_dir, preset)
-    )
+    if pretrained:
+        pre = _absolute(Path(pretrained))
+    else:
+        from skimo_cli.errors import CheckpointError
+
+        try:
+            pre = find_pretrained(preset.name, runs_dir, preset)
+        except CheckpointError:
+            shipped = shipped_skill_for(preset)  # a fresh machine: the skills skimo ships
+            if shipped is None:
+                raise
+            pre = shipped
     if not pre.exists():
         from skimo_cli.errors import CheckpointError
 
@@ -982,7 +1221,12 @@ def evaluate(
     agent = SkiMoAgent(learner.model, learner.policy, preset, dev)
     n = episodes or preset.eval.episodes
     s = preset.seed + 20_000 if seed is None else seed
-    run_dir = Path(ckpt["path"]).parent.parent
+    if ckpt.get("skill_file"):  # no run directory: <runs>/<preset>/<file stem>-skills/eval/
+        from skimo_cli.paths import runs_root
+
+        run_dir = runs_root(None) / preset.name / f"{Path(ckpt['path']).stem}-skills"
+    else:
+        run_dir = Path(ckpt["path"]).parent.parent
     stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
     out, made = _new_eval_dir(Path(out_dir).expanduser() if out_dir else run_dir / "eval", stamp)
     writer: dict[str, Any] = {"video": None, "episode": -1}

@@ -81,7 +81,8 @@ def test_cli_pretrain_writes_a_complete_run(tmp_path, data_root):
     ):
         assert (run / name).exists(), name
     lines = read_metrics(run)
-    assert [m["step"] for m in lines if m["phase"] == "train"] == [2, 4, 6, 8]
+    # the first step has a line of its own (the first metrics within seconds, issue 26)
+    assert [m["step"] for m in lines if m["phase"] == "train"] == [1, 2, 4, 6, 8]
     assert [m["step"] for m in lines if m["phase"] == "val"] == [4, 8]
     val = [m for m in lines if m["phase"] == "val"][-1]
     assert {
@@ -100,7 +101,7 @@ def test_cli_pretrain_writes_a_complete_run(tmp_path, data_root):
     report = check_mcap(mcap)
     assert report["ok"], report
     assert report["topics"] == {
-        "/pretrain/train": 4,
+        "/pretrain/train": 5,
         "/pretrain/val": 2,
         "/pretrain/open_loop": 4,
         "/pretrain/paths": 2,
@@ -426,7 +427,7 @@ def test_kill_9_then_resume_logs_every_step_once(tmp_path, data_root):
                               "--data-dir", str(data_root), "--json"])  # fmt: skip
     assert res.exit_code == 0, res.output
     metrics_steps = [m["step"] for m in read_metrics(run) if m["phase"] == "train"]
-    assert _mcap_steps(run) == metrics_steps == list(range(2, ckpt_step + 7, 2))
+    assert _mcap_steps(run) == metrics_steps == [1, *range(2, ckpt_step + 7, 2)]
     val_steps = [m["step"] for m in read_metrics(run) if m["phase"] == "val"]
     assert _mcap_steps(run, "/pretrain/val") == val_steps == sorted(set(val_steps))
     checked = runner.invoke(app, ["logs", "check", str(run), "--json"])
@@ -455,7 +456,7 @@ def test_logs_check(tmp_path, data_root):
     assert ok.exit_code == 0, ok.output
     rep = json.loads(ok.stdout)
     assert (
-        rep["ok"] and len(rep["files"]) == 1 and rep["files"][0]["topics"]["/pretrain/train"] == 2
+        rep["ok"] and len(rep["files"]) == 1 and rep["files"][0]["topics"]["/pretrain/train"] == 3
     )
     # a log cut short (as a kill would leave it) is reported, with exit code 3
     path = rep["files"][0]["path"]

@@ -47,8 +47,14 @@ def checkpoint_dir(run: Path) -> Path:
     return Path(run) / "checkpoints"
 
 
-def save_checkpoint(run: Path, payload: dict[str, Any], *, name: str | None = None) -> Path:
-    """Write ``payload`` to ``<run>/checkpoints/<name>`` atomically and move ``latest`` to it."""
+def save_checkpoint(
+    run: Path, payload: dict[str, Any], *, name: str | None = None, replaces: Path | None = None
+) -> Path:
+    """Write ``payload`` to ``<run>/checkpoints/<name>`` atomically and move ``latest`` to it.
+
+    ``replaces``: an earlier checkpoint of the run to remove once this one and the pointer are in
+    place (the loops' wall-clock checkpoints keep only the newest of their own).
+    """
     step = int(payload["step"])
     directory = checkpoint_dir(run)
     directory.mkdir(parents=True, exist_ok=True)
@@ -72,6 +78,9 @@ def save_checkpoint(run: Path, payload: dict[str, Any], *, name: str | None = No
             raise named_os_error(e, final) from e
         raise
     atomic_write_text(directory / LATEST, name + "\n")
+    if replaces is not None and Path(replaces) != final:
+        with contextlib.suppress(FileNotFoundError):
+            Path(replaces).unlink()
     return final
 
 
@@ -99,6 +108,14 @@ def load_checkpoint(
 ) -> dict[str, Any]:
     """Load and sanity-check a checkpoint; ``kind`` ("pretrain"/"train") must match if given."""
     file = resolve_checkpoint(path)
+    from skimo_cli.engine.skillfile import is_skill_file, load_skill_file
+
+    if is_skill_file(file):  # a pre-training exported with `skimo pretrain export`
+        if kind is not None and kind != "pretrain":
+            raise CheckpointError(
+                f"{file}: a skill file holds a pre-training, but a '{kind}' checkpoint is needed"
+            )
+        return load_skill_file(file, map_location=map_location)
     verify_checkpoint_file(file)
     try:
         data = torch.load(file, map_location=map_location, weights_only=True)

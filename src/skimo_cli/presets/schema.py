@@ -314,6 +314,14 @@ class PretrainConfig(_Frozen):
     checkpoint_every: int = Field(
         default=5000, gt=0, description="Pre-training steps between checkpoints."
     )
+    checkpoint_minutes: float = Field(
+        default=10.0,
+        ge=0,
+        description="Also write a checkpoint whenever this many minutes of wall-clock time have "
+        "passed since the last one (0: by steps only). A machine lost (kill -9, a reclaimed VM) "
+        "loses at most this much work; learning is unchanged (skimo's choice, not in the paper "
+        "or the official code, which saves by steps only).",
+    )
     log_windows: int = Field(
         default=4,
         ge=0,
@@ -449,6 +457,13 @@ class RLConfig(_Frozen):
         default=50_000,
         gt=0,
         description="Env steps between checkpoints (written at the next episode end, with the replay buffer).",
+    )
+    checkpoint_minutes: float = Field(
+        default=10.0,
+        ge=0,
+        description="Also write a checkpoint at the first episode end after this many minutes of "
+        "wall-clock time since the last one (0: by env steps only); only the newest of these is "
+        "kept. Learning is unchanged (skimo's choice, not in the paper or the official code).",
     )
     plan_log_every: int = Field(
         default=10_000,

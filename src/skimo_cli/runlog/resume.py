@@ -20,12 +20,14 @@ RESUMABLE: dict[str, tuple[str, ...]] = {
         "pretrain.log_every",
         "pretrain.val_every",
         "pretrain.checkpoint_every",
+        "pretrain.checkpoint_minutes",
     ),
     "train": (
         "rl.total_steps",
         "rl.eval_every",
         "rl.eval_episodes",
         "rl.checkpoint_every",
+        "rl.checkpoint_minutes",
         "rl.log_rotate_steps",
     ),
 }

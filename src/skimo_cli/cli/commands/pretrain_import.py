@@ -1,7 +1,8 @@
 """``skimo pretrain import CKPT``: an official pre-trained checkpoint as a skimo pre-training run.
 
 ``skimo pretrain`` stays one command whose options start a pre-training run; a first argument
-``import`` hands the rest of the command line to :func:`import_` instead
+``import`` (or ``export``, ``shipped``: :mod:`.pretrain_skills`) hands the rest of the command
+line to that sub-command instead
 (:class:`PretrainCommand`, a click-level dispatch), so every existing ``skimo pretrain ...``
 invocation parses exactly as before.
 """
@@ -18,10 +19,12 @@ from typer.core import TyperCommand
 from skimo_cli import api
 from skimo_cli.cli.common import err_console, guarded, out_console, print_json
 
-SUBCOMMANDS = ("import",)
+SUBCOMMANDS = ("import", "export", "shipped")
 EPILOG = (
     "Also: skimo pretrain import CKPT --preset ENV --preset official  -- turn the authors' "
-    "pre-trained checkpoint into a pre-training run (skimo pretrain import --help)."
+    "pre-trained checkpoint into a pre-training run (skimo pretrain import --help); "
+    "skimo pretrain export RUN --out FILE.safetensors  -- a skill file of a pre-training; "
+    "skimo pretrain shipped  -- the skill files that ship with skimo."
 )
 
 
@@ -79,21 +82,25 @@ def import_(
     out_console().print(table)
 
 
-_import_command: Any = None
+_commands: dict[str, Any] = {}
 
 
-def import_command() -> Any:
-    """The click command of :func:`import_` (built once, on first use)."""
-    global _import_command
-    if _import_command is None:
+def sub_command(name: str) -> Any:
+    """The click command of ``skimo pretrain NAME`` (built once, on first use)."""
+    if name not in _commands:
+        from skimo_cli.cli.commands import pretrain_skills
+
+        func = {"import": import_, "export": pretrain_skills.export,
+                "shipped": pretrain_skills.shipped}[name]  # fmt: skip
         sub = typer.Typer(add_completion=False, pretty_exceptions_show_locals=False)
-        sub.command("import")(import_)
-        _import_command = typer.main.get_command(sub)
-    return _import_command
+        sub.command(name)(func)
+        _commands[name] = typer.main.get_command(sub)
+    return _commands[name]
 
 
 class PretrainCommand(TyperCommand):
-    """``skimo pretrain``, plus ``skimo pretrain import ...`` dispatched on the first argument.
+    """``skimo pretrain``, plus ``skimo pretrain import|export|shipped ...`` dispatched on the
+    first argument.
 
     The parent group calls ``make_context`` and then ``ctx.command.invoke(ctx)``; for ``import``
     the context made is the import command's, so it parses and runs the rest of the line.
@@ -108,5 +115,5 @@ class PretrainCommand(TyperCommand):
     ) -> Any:  # typer's click Context (vendored as a private module)
         if args and args[0] in SUBCOMMANDS:
             name = f"{info_name} {args[0]}" if info_name else args[0]
-            return import_command().make_context(name, list(args[1:]), parent=parent, **extra)
+            return sub_command(args[0]).make_context(name, list(args[1:]), parent=parent, **extra)
         return super().make_context(info_name, args, parent=parent, **extra)

@@ -22,6 +22,16 @@ from skimo_cli.cli.common import (
 )
 
 
+def _pretrained_line(path: Path) -> str:
+    """The one line naming the pre-training a run starts from (the shipped skills said so)."""
+    if api.is_shipped(path):
+        return (
+            f"[yellow]no pre-training run of this preset here: using the skills shipped with skimo, "
+            f"{path.name} (`skimo pretrain shipped`; --pretrained RUN or FILE uses another)[/]"
+        )
+    return f"[dim]pre-trained checkpoint: {path}[/]"
+
+
 @guarded
 def train(
     preset: list[str] = typer.Option(
@@ -100,7 +110,7 @@ def train(
             presets=list(preset), sets=list(set_), pretrained=pretrained, seeds=seeds, seed=seed, jobs=jobs,
             steps=steps, device=device, runs_dir=runs_dir, resume=resume, argv=list(sys.argv),
             hooks=TrainHooks(on_episode=on_episode, on_update=on_update, on_eval=on_eval, should_stop=should_stop),
-            on_start=on_start, on_pretrained=lambda p: con.print(f"[dim]pre-trained checkpoint: {p}[/]"),
+            on_start=on_start, on_pretrained=lambda p: con.print(_pretrained_line(p)),
         )  # fmt: skip
     if json_:
         print_json(summary)

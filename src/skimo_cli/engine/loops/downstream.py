@@ -10,8 +10,9 @@ episodes (with ``rl.warmup_update_burst`` the first round adds
 ``warmup_steps * minibatches / env_steps_per_update`` updates). The planning schedules read the
 env step of the last round, as in the official code.
 
-Checkpoints (every ``rl.checkpoint_every`` env steps, written at the next episode end, and at the
-end) hold the learner, the replay buffer, every random state (replay sampling, update noise,
+Checkpoints (every ``rl.checkpoint_every`` env steps and after ``rl.checkpoint_minutes`` of wall
+clock, written at the next episode end, and at the end; of the wall-clock ones only the newest
+is kept) hold the learner, the replay buffer, every random state (replay sampling, update noise,
 acting noise, the env's own generator) and the loop counters, so ``--resume`` continues exactly.
 The loop never prints; it reports through :class:`TrainHooks`.
 """
@@ -90,11 +91,15 @@ class TrainRun:
         self.mcap: McapLog | None = None  # the open log while run_until runs
         self.log_position: dict[str, Any] | None = None  # the restored checkpoint's log position
         self.recent_scores: list[float] = []
+        self._timed_checkpoint: Path | None = None  # the newest checkpoint due by time only
+        self.clock = time.monotonic  # wall clock of checkpoint_minutes (a test may replace it)
         if resume:
             self._restore()
 
     # -- checkpoints -------------------------------------------------------------------------
-    def checkpoint(self) -> Path:
+    def checkpoint(self, *, timed: bool = False) -> Path:
+        """Write a checkpoint (model, optimisers, replay, generators, loop counters). ``timed``:
+        one due by wall-clock time only, replaced by the next checkpoint of any kind."""
         env_rng = self.env.unwrapped.np_random.bit_generator.state if self.env_seeded else None
         payload = {
             "kind": "train",
@@ -124,7 +129,9 @@ class TrainRun:
         }
         if self.mcap is not None:  # where the log stands, so a resumed run continues it there
             payload["log"] = self.log_position = log_position(self.mcap)
-        return save_checkpoint(self.run, payload)
+        path = save_checkpoint(self.run, payload, replaces=self._timed_checkpoint)
+        self._timed_checkpoint = path if timed else None
+        return path
 
     def _restore(self) -> None:
         ckpt = load_for_resume(self.run, "train", self.preset, self.learner)
@@ -332,6 +339,9 @@ class TrainRun:
         stopped = False
         last_eval: dict[str, Any] = {}
         t0, s0 = time.perf_counter(), self.env_step
+        # wall-clock checkpoints beside rl.checkpoint_every (at an episode end, like those)
+        every_s = self.rl.checkpoint_minutes * 60.0 if self.rl.checkpoint_minutes > 0 else None
+        last_ckpt = self.clock()
         try:
             while self.env_step < total_steps:
                 if self.env_step - file_start >= self.rl.log_rotate_steps:
@@ -358,6 +368,10 @@ class TrainRun:
                     while self.next_checkpoint <= self.env_step:
                         self.next_checkpoint += self.rl.checkpoint_every
                     self.checkpoint()
+                    last_ckpt = self.clock()
+                elif every_s is not None and self.clock() - last_ckpt >= every_s:
+                    self.checkpoint(timed=True)
+                    last_ckpt = self.clock()
                 if hooks.should_stop():
                     stopped = True
                     break

@@ -6,7 +6,8 @@ the updates since the last line) goes to ``metrics.jsonl`` and MCAP; every ``val
 fixed set of validation windows gives the validation losses, the open-loop prediction error of
 the skill dynamics after 1..N skills, MCAP messages of real vs imagined states (and, for Maze,
 3D line strips and a PNG of the paths); every ``checkpoint_every`` steps and at the end a
-checkpoint is written.
+checkpoint is written, and also whenever ``checkpoint_minutes`` of wall-clock time have passed
+since the last one (the first metrics line is written after the first step).
 
 Reproducibility: the training windows come from a NumPy generator and every random number of the
 loss from a torch generator, both seeded from the run's seed and saved in each checkpoint with
@@ -170,6 +171,8 @@ class PretrainRun:
         self.log_position: dict[str, Any] | None = None  # the restored checkpoint's log position
         self.accum: dict[str, float] = {}
         self.accum_count = 0
+        self._timed_checkpoint: Path | None = None  # the newest checkpoint due by time only
+        self.clock = time.monotonic  # wall clock of checkpoint_minutes (a test may replace it)
         self.data_sha256 = str(dataset.manifest.get("data_sha256", ""))
         self.walls = None
         if preset.env.kind == "maze":
@@ -180,7 +183,9 @@ class PretrainRun:
             self._restore()
 
     # -- checkpoints -------------------------------------------------------------------------
-    def checkpoint(self) -> Path:
+    def checkpoint(self, *, timed: bool = False) -> Path:
+        """Write a checkpoint. ``timed``: one due by wall-clock time only, replaced by the next
+        checkpoint of any kind (the step-interval and final checkpoints are kept)."""
         payload = {
             "kind": "pretrain",
             "step": self.step,
@@ -193,10 +198,33 @@ class PretrainRun:
         }
         if self.mcap is not None:  # where the log stands, so a resumed run continues it there
             payload["log"] = self.log_position = log_position(self.mcap)
-        return save_checkpoint(self.run, payload)
+        path = save_checkpoint(self.run, payload, replaces=self._timed_checkpoint)
+        self._timed_checkpoint = path if timed else None
+        return path
 
     def _restore(self) -> None:
         ckpt = load_for_resume(self.run, "pretrain", self.preset, self.learner)
+        self._restore_payload(ckpt)
+
+    def restore_from_skill_file(self, payload: dict[str, Any]) -> None:
+        """Continue the pre-training a skill file with optimiser state holds (``pretrain
+        --resume FILE``): model, optimisers, random generators, step and metrics accumulator,
+        so this run's losses are the ones a resume of the original run would have written."""
+        from skimo_cli.presets import preset_from_dict
+        from skimo_cli.runlog.resume import same_but_resumable
+
+        theirs = preset_from_dict(payload["preset"], source=payload["path"])
+        if not same_but_resumable(theirs, self.preset, "pretrain"):
+            raise CheckpointError(
+                f"{payload['path']}: the skill file's preset differs from the run's"
+            )
+        try:
+            self.learner.load_state_dict(payload["state"])
+        except (RuntimeError, ValueError, KeyError) as e:
+            raise CheckpointError(f"{payload['path']}: does not match this model ({e})") from None
+        self._restore_payload(payload)
+
+    def _restore_payload(self, ckpt: dict[str, Any]) -> None:
         if (
             ckpt["dataset_sha256"]
             and self.data_sha256
@@ -207,7 +235,7 @@ class PretrainRun:
                 f"dataset now has {self.data_sha256[:12]}… (was it regenerated?)"
             )
         self.rng = rng_from_state(ckpt["rng"]["numpy"])
-        self.gen.set_state(ckpt["rng"]["torch"])
+        self.gen.set_state(ckpt["rng"]["torch"].to(dtype=torch.uint8, device="cpu"))
         self.step = int(ckpt["step"])
         self.accum = dict(ckpt["accum"]["sums"])
         self.accum_count = int(ckpt["accum"]["count"])
@@ -277,12 +305,18 @@ class PretrainRun:
         last_train: dict[str, float] = {}
         stopped = False
         t0, s0 = time.perf_counter(), self.step
+        # wall-clock checkpoints beside the step interval: a lost machine loses at most
+        # checkpoint_minutes of work (they write the same file a step checkpoint would)
+        every_s = cfg.checkpoint_minutes * 60.0 if cfg.checkpoint_minutes > 0 else None
+        last_ckpt = self.clock()
         try:
             while self.step < total_steps:
                 step_metrics = self.train_step()
                 if hooks.on_step:
                     hooks.on_step(self.step, total_steps, step_metrics)
-                if self.step % cfg.log_every == 0 or self.step == total_steps:
+                # the first step gets a line too: the first metrics come seconds after the start
+                # (log_every is minutes), at the same step in a fresh and a resumed run
+                if self.step % cfg.log_every == 0 or self.step == total_steps or self.step == 1:
                     last_train = self.flush_train_metrics()
                     elapsed = time.perf_counter() - t0
                     timing = {
@@ -305,6 +339,10 @@ class PretrainRun:
                         hooks.on_validation(self.step, last_val)
                 if self.step % cfg.checkpoint_every == 0:
                     self.checkpoint()
+                    last_ckpt = self.clock()
+                elif every_s is not None and self.clock() - last_ckpt >= every_s:
+                    self.checkpoint(timed=True)
+                    last_ckpt = self.clock()
                 if hooks.should_stop():
                     stopped = True
                     break
