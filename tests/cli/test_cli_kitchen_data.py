@@ -36,8 +36,16 @@ def test_fetch_minari_directory_then_info(tmp_path):
     assert info.exit_code == 0, info.output
     shown = json.loads(info.stdout)
     assert shown["data_sha256"] == out["data_sha256"] and shown["source"]["kind"] == "minari"
+    # the paper's task orders are counted for imported data too (issue 25)
+    seqs = shown["kitchen_subtasks"]["task_sequences"]
+    assert seqs["trajectories"] == 3 and set(seqs) == {"trajectories", "kitchen", "misaligned"}
+    for task in ("kitchen", "misaligned"):
+        for how in ("from_start", "in_order", "credited"):
+            counts = [seqs[task][how][str(k)] for k in range(1, 5)]
+            assert counts == sorted(counts, reverse=True) and 0 <= counts[-1] <= counts[0] <= 3
     table = runner.invoke(app, ["data", "info", "kitchen", "--data-dir", str(tmp_path / "d")])
     assert table.exit_code == 0 and "kind=minari" in table.stdout and "30 / 9" in table.stdout
+    assert "task orders" in table.stdout
     again = _fetch(tmp_path / "d", ds_dir)  # exists: kept, and said so
     assert again.exit_code == 0 and "already exists" in again.stderr
 

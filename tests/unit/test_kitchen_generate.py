@@ -179,3 +179,41 @@ def test_summary_of_an_imported_style_dataset_without_generator_stats():
     assert s["trajectories_completing"]["microwave"] == 1 and s["mean_subtasks_per_trajectory"] == 1
     assert "success_rate" not in s
     assert np.array(s["transitions"]["counts"])[0, list(kc.SUBTASKS).index("microwave")] == 1
+
+
+def _trajectory(done_at: dict[str, int], T: int = 6) -> dict:
+    """States [T, 30] with every subtask away from its goal except those in ``done_at``, which
+    reach their goal at the given step and stay there."""
+    idx, goals, _ = kc.subtask_definitions()
+    obs = np.zeros((T, 30), dtype=np.float32)
+    for name in kc.SUBTASKS:
+        obs[:, idx[name]] = goals[name] + 1.0
+    for name, t in done_at.items():
+        obs[t:, idx[name]] = goals[name]
+    return {"obs": obs, "actions": np.zeros((T, 9)), "dones": [0] * (T - 1) + [1]}
+
+
+@pytest.mark.mujoco
+def test_task_sequence_counts_of_hand_made_trajectories():
+    """`skimo data info kitchen`: the paper's two task orders, from the start, in order with
+    others between, and as the environment's in-order reward would credit them."""
+    trajs = [
+        _trajectory({"microwave": 1, "kettle": 2, "bottom burner": 3, "light switch": 4}),
+        # kettle before microwave: not in order, but the reward credits both when the microwave
+        # is done (the kettle is still at its goal), then the burner
+        _trajectory({"kettle": 1, "microwave": 2, "bottom burner": 3}),
+        _trajectory({"light switch": 1}),
+    ]
+    ds = from_trajectories(trajs, {"env": "kitchen"})
+    c = G.kitchen_subtask_summary(ds)["task_sequences"]
+    assert c["trajectories"] == 3
+    k = c["kitchen"]
+    assert k["tasks"] == ["microwave", "kettle", "bottom burner", "light switch"]
+    assert k["from_start"] == {"1": 1, "2": 1, "3": 1, "4": 1}
+    assert k["in_order"] == {"1": 2, "2": 1, "3": 1, "4": 1}
+    assert k["credited"] == {"1": 2, "2": 2, "3": 2, "4": 1}
+    m = c["misaligned"]
+    assert m["tasks"] == ["microwave", "light switch", "slide cabinet", "hinge cabinet"]
+    assert m["from_start"] == {"1": 1, "2": 0, "3": 0, "4": 0}
+    assert m["in_order"] == {"1": 2, "2": 1, "3": 0, "4": 0}
+    assert m["credited"] == {"1": 2, "2": 1, "3": 0, "4": 0}

@@ -350,6 +350,7 @@ def kitchen_subtask_summary(ds: Dataset) -> dict[str, Any]:
         "trajectories_completing": completed,
         "mean_subtasks_per_trajectory": float(np.mean([len(s) for s in sequences])),
         "transitions": transition_counts(sequences),
+        "task_sequences": task_sequence_counts(ds, sequences),
     }
     gen = ds.manifest.get("generator")
     if isinstance(gen, dict) and "subtask_attempts" in gen:
@@ -358,3 +359,45 @@ def kitchen_subtask_summary(ds: Dataset) -> dict[str, Any]:
         out["success_rate"] = gen.get("subtask_success_rate")
         out["outcomes"] = gen.get("outcomes")
     return out
+
+
+def _is_subsequence(part: list[str], seq: list[str]) -> bool:
+    it = iter(seq)
+    return all(any(x == y for y in it) for x in part)
+
+
+def task_sequence_counts(ds: Dataset, sequences: list[list[str]] | None = None) -> dict[str, Any]:
+    """How often the paper's two task orders occur in a Kitchen dataset, in full (k = 4) and as
+    prefixes k = 1..3 -- the first thing to ask of kitchen data (issue 25; the paper's Kitchen
+    task is well aligned with D4RL's data, the Mis-aligned one is not).
+
+    Per task (``kitchen``: microwave, kettle, bottom burner, light switch; ``misaligned``:
+    microwave, light switch, slide cabinet, hinge cabinet) and k, the number of trajectories
+    whose
+
+    * ``from_start``: first k completed subtasks are the task's first k (what a trajectory shows
+      when it does just the task);
+    * ``in_order``: completed subtasks contain the task's first k in that order, others possibly
+      between them;
+    * ``credited``: states earn at least k under the environment's in-order reward
+      (:func:`skimo_cli.envs.kitchen.ordered_progress`: the reward the trajectory would get as
+      an episode of that task).
+    """
+    from skimo_cli.envs.kitchen import KITCHEN_TASKS, MISALIGNED_TASKS, ordered_progress
+
+    bounds = list(zip(ds.offsets[:-1], ds.offsets[1:], strict=True))
+    if sequences is None:
+        sequences = [subtask_order(ds.observations[a:b]) for a, b in bounds]
+    out: dict[str, Any] = {"trajectories": len(sequences)}
+    for name, tasks in (("kitchen", KITCHEN_TASKS), ("misaligned", MISALIGNED_TASKS)):
+        credited = [int(ordered_progress(tasks, ds.observations[a:b])[-1]) for a, b in bounds]
+        row: dict[str, Any] = {"tasks": list(tasks)}
+        for key, test in (
+            ("from_start", lambda seq, k: seq[:k] == list(tasks[:k])),
+            ("in_order", lambda seq, k: _is_subsequence(list(tasks[:k]), seq)),
+        ):
+            row[key] = {str(k): sum(bool(test(seq, k)) for seq in sequences) for k in range(1, 5)}
+        row["credited"] = {str(k): sum(c >= k for c in credited) for k in range(1, 5)}
+        out[name] = row
+    return out
+

@@ -193,3 +193,25 @@ def _render_kitchen_subtasks(ks: dict) -> None:
         mat.add_row(name, *(str(c) if c else "·" for c in counts))
     con.print(mat)
     con.print("  " + ", ".join(f"{v} = {k}" for k, v in short.items()))
+    seqs = ks.get("task_sequences")
+    if isinstance(seqs, dict):
+        n = seqs["trajectories"]
+        tab = Table(
+            title=f"the paper's task orders in the {n:,} trajectories (prefix of length k)",
+            title_justify="left",
+        )
+        tab.add_column("task")
+        tab.add_column("counted as")
+        for k in range(1, 5):
+            tab.add_column(f"k={k}" + (" (full)" if k == 4 else ""), justify="right")
+        for name in ("kitchen", "misaligned"):
+            row = seqs[name]
+            label = f"{name}: " + " → ".join(row["tasks"])
+            for key, what in (
+                ("from_start", "first k subtasks"),
+                ("in_order", "in order, others between"),
+                ("credited", "in-order reward ≥ k"),
+            ):
+                tab.add_row(label if key == "from_start" else "", what,
+                            *(f"{row[key][str(k)]:,}" for k in range(1, 5)))  # fmt: skip
+        con.print(tab)
