@@ -59,7 +59,7 @@ def test_pretrain_a_few_steps_on_kitchen_data(pretrained, preset):
     out = pretrained[preset]
     assert out["finished"] and out["step"] == 4 and f"/{preset}/" in out["run"]
     lines = read_metrics(out["run"])
-    assert [m["step"] for m in lines if m["phase"] == "train"] == [2, 4]
+    assert [m["step"] for m in lines if m["phase"] == "train"] == [1, 2, 4]
     val = [m for m in lines if m["phase"] == "val"][-1]
     losses = {"loss/recon", "loss/consistency", "loss/bc", "loss/encoder_kl", "loss/prior_kl"}
     assert losses <= set(val) and all(np.isfinite(val[k]) for k in losses)
@@ -100,6 +100,36 @@ def test_train_then_eval_on_kitchen(roots, pretrained):
     ep = report["per_episode"][0]
     assert {k for k in ep if k.startswith("subtask/")} == names
     assert sum(ep[k] for k in names) == ep["return"]
+
+
+def test_eval_prior_on_a_kitchen_pretraining_run(roots, pretrained):
+    """`skimo eval KITCHEN_PRETRAIN_RUN --policy prior --episodes 5 --json`: the score, the
+    subtasks reached in any order, per-subtask rates, the first reached, the latent errors; and
+    the one-line summary in the table output (issue 25 item 3)."""
+    from skimo_cli.envs.kitchen import SUBTASK_NAMES
+
+    pre = pretrained["kitchen"]["run"]
+    args = ["eval", pre, "--policy", "prior", "--episodes", "5", "--data-dir", str(roots / "data")]
+    res = runner.invoke(app, [*args, "--json"])
+    assert res.exit_code == 0, res.output
+    rep = json.loads(res.stdout)
+    assert rep["policy"] == "prior" and rep["episodes"] == 5 and rep["metric"] == "subtasks"
+    eps = rep["per_episode"]
+    for ep in eps:
+        assert ep["reached_count"] == len(ep["reached"]) == len(set(ep["reached"]))
+        assert set(ep["reached"]) <= set(SUBTASK_NAMES)
+        assert ep["first_reached"] == (ep["reached"][0] if ep["reached"] else None)
+        # a subtask credited in order was at its goal during the episode
+        credited = {n for n in SUBTASK_NAMES if ep[f"subtask/{n}"]}
+        assert credited <= set(ep["reached"])
+    assert rep["reached_mean"] == np.mean([ep["reached_count"] for ep in eps])
+    assert sum(rep["first_reached"].values()) == 5
+    assert set(rep["subtask_rates"]) == set(SUBTASK_NAMES)
+    for name, rate in rep["reached_rates"].items():
+        assert rate == np.mean([name in ep["reached"] for ep in eps])
+    assert np.isfinite(rep["latent_error"]["offline_posterior"])
+    table = runner.invoke(app, args)
+    assert table.exit_code == 0 and "reached in any order per episode" in table.stdout
 
 
 @pytest.mark.slow

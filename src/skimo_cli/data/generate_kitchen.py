@@ -400,4 +400,3 @@ def task_sequence_counts(ds: Dataset, sequences: list[list[str]] | None = None) 
         row["credited"] = {str(k): sum(c >= k for c in credited) for k in range(1, 5)}
         out[name] = row
     return out
-

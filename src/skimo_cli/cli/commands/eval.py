@@ -81,16 +81,30 @@ def eval_(
         return
     con = out_console()
     table = Table(title=f"evaluation of {report['checkpoint']}", title_justify="left")
-    for col in ("episode", "return", report["metric"], "length"):
+    reached = "reached_mean" in report
+    for col in ("episode", "return", report["metric"], "length") + (
+        ("reached (any order)",) if reached else ()
+    ):
         table.add_column(col)
     for r in report["per_episode"]:
-        table.add_row(
-            str(r["episode"]), f"{r['return']:.1f}", f"{r['score']:.2f}", str(r["length"])
-        )
+        row = [str(r["episode"]), f"{r['return']:.1f}", f"{r['score']:.2f}", str(r["length"])]
+        if reached:
+            row.append(", ".join(r["reached"]) or "-")
+        table.add_row(*row)
     con.print(table)
     con.print(
         f"{report['metric']}: {report['score_mean']:.3f} ± {report['score_std']:.3f} over {report['episodes']} episodes"
     )
+    if reached:  # Kitchen: one line on what the skills do, in order and in any order
+        rates = report["reached_rates"]
+        top = ", ".join(
+            f"{n} {rates[n]:.0%}" for n in sorted(rates, key=lambda n: -rates[n]) if rates[n] > 0
+        )
+        first = ", ".join(f"{n} {c}" for n, c in report["first_reached"].items())
+        con.print(
+            f"subtasks: {report['score_mean']:.2f} credited in order, {report['reached_mean']:.2f} "
+            f"reached in any order per episode; reached: {top or 'none'}; first: {first}"
+        )  # fmt: skip
     if "distance_min_mean" in report:
         con.print(
             f"goal {report.get('goal')}: closest {report['distance_min_mean']:.2f}, "

@@ -32,6 +32,34 @@ def subtask_flags(info: dict[str, Any]) -> dict[str, int]:
     return {f"subtask/{name}": int(bool(v)) for name, v in flags.items()}
 
 
+class _Reached:
+    """Subtasks an episode brings to their goal in *any* order (Kitchen's ``info["at_goal"]``),
+    beside the in-order credit of ``info["subtasks"]``: which, in the order first reached, and
+    so the first one. Subtasks already at their goal at reset are not counted."""
+
+    def __init__(self, info: dict[str, Any]) -> None:
+        at = info.get("at_goal")
+        self.active = isinstance(at, dict)
+        self.initial = {k for k, v in at.items() if v} if self.active else set()
+        self.order: list[str] = []
+
+    def see(self, info: dict[str, Any]) -> None:
+        if not self.active:
+            return
+        for name, v in info.get("at_goal", {}).items():
+            if v and name not in self.initial and name not in self.order:
+                self.order.append(name)
+
+    def record(self) -> dict[str, Any]:
+        if not self.active:
+            return {}
+        return {
+            "reached": list(self.order),
+            "reached_count": len(self.order),
+            "first_reached": self.order[0] if self.order else None,
+        }
+
+
 def run_episodes(
     agent: SkiMoAgent,
     env: Any,
@@ -52,7 +80,9 @@ def run_episodes(
     --policy prior``: the pre-trained skill prior's own samples), instead of the evaluation
     choice (CEM without noise, or the policy's mode).
     Returns per-episode ``{"episode", "return", "score", "length", "success"}`` plus, for
-    tasks made of subtasks, ``subtask/<name>`` flags (:func:`subtask_flags`), and for tasks
+    tasks made of subtasks, ``subtask/<name>`` flags (:func:`subtask_flags`; in-order credit),
+    for Kitchen the subtasks brought to their goal in any order (``reached``,
+    ``reached_count``, ``first_reached``), and for tasks
     with a goal distance (Maze) ``distance_final`` and ``distance_min`` over the episode.
     """
     spec = env_spec(preset)
@@ -63,6 +93,7 @@ def run_episodes(
         obs, info = env.reset(seed=seed + i)
         done, ret, t, prev_mean = False, 0.0, 0, None
         d_min = info.get("distance")
+        reach = _Reached(info)
         while not done:
             z, prev_mean, _ = agent.choose_skill(
                 obs, env_step=0 if sample_skills else preset.rl.warmup_steps,
@@ -77,6 +108,7 @@ def run_episodes(
                 done = bool(terminated or truncated)
                 if d_min is not None and "distance" in info:
                     d_min = min(d_min, float(info["distance"]))
+                reach.see(info)
                 if on_step is not None:
                     on_step(i, t, obs, action, float(reward), done, z_np)
                 t += 1
@@ -90,6 +122,7 @@ def run_episodes(
                 "length": t,
                 "success": bool(info.get("success", False)),
                 **subtask_flags(info),
+                **reach.record(),
                 **(
                     {"distance_final": float(info["distance"]), "distance_min": float(d_min)}
                     if d_min is not None and "distance" in info
@@ -98,6 +131,33 @@ def run_episodes(
             }
         )
     return results
+
+
+def subtask_summary(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Over episodes with subtasks: each subtask's in-order credit rate (``subtask_rates``)
+    and, where reported, its any-order rate (``reached_rates``), the mean number reached in
+    any order and how often each subtask was the first one reached (``first_reached``,
+    ``none`` for episodes that reached none)."""
+    if not results:
+        return {}
+    out: dict[str, Any] = {}
+    names = sorted({k.split("/", 1)[1] for r in results for k in r if k.startswith("subtask/")})
+    if names:
+        out["subtask_rates"] = {
+            n: float(np.mean([r.get(f"subtask/{n}", 0) for r in results])) for n in names
+        }
+    if all("reached" in r for r in results):
+        seen = sorted({n for r in results for n in r["reached"]} | set(names))
+        out["reached_mean"] = float(np.mean([r["reached_count"] for r in results]))
+        out["reached_rates"] = {
+            n: float(np.mean([n in r["reached"] for r in results])) for n in seen
+        }
+        first: dict[str, int] = {}
+        for r in results:
+            key = r["first_reached"] or "none"
+            first[key] = first.get(key, 0) + 1
+        out["first_reached"] = dict(sorted(first.items(), key=lambda kv: -kv[1]))
+    return out
 
 
 def summarize(results: list[dict[str, Any]], score_name: str) -> dict[str, Any]:
@@ -114,6 +174,7 @@ def summarize(results: list[dict[str, Any]], score_name: str) -> dict[str, Any]:
             for key in ("distance_final", "distance_min")
             if results and all(key in r for r in results)
         },
+        **subtask_summary(results),
     }
 
 
