@@ -392,11 +392,13 @@ def task_sequence_counts(ds: Dataset, sequences: list[list[str]] | None = None) 
     for name, tasks in (("kitchen", KITCHEN_TASKS), ("misaligned", MISALIGNED_TASKS)):
         credited = [int(ordered_progress(tasks, ds.observations[a:b])[-1]) for a, b in bounds]
         row: dict[str, Any] = {"tasks": list(tasks)}
-        for key, test in (
-            ("from_start", lambda seq, k: seq[:k] == list(tasks[:k])),
-            ("in_order", lambda seq, k: _is_subsequence(list(tasks[:k]), seq)),
-        ):
-            row[key] = {str(k): sum(bool(test(seq, k)) for seq in sequences) for k in range(1, 5)}
+        row["from_start"] = {
+            str(k): sum(seq[:k] == list(tasks[:k]) for seq in sequences) for k in range(1, 5)
+        }
+        row["in_order"] = {
+            str(k): sum(_is_subsequence(list(tasks[:k]), seq) for seq in sequences)
+            for k in range(1, 5)
+        }
         row["credited"] = {str(k): sum(c >= k for c in credited) for k in range(1, 5)}
         out[name] = row
     return out
