@@ -67,3 +67,58 @@ def test_an_archived_run_with_gzipped_metrics_is_read_like_a_live_one(tmp_path):
     assert (
         (a.episodes, a.evals, a.seed) == (b.episodes, b.evals, b.seed) == (a.episodes, a.evals, 3)
     )
+
+
+def _preset(overlays=(), sets=()):
+    from skimo_cli.presets import load_preset
+
+    return load_preset("maze", list(overlays), list(sets)).model_dump(mode="json")
+
+
+def test_group_labels_name_only_what_differs_between_the_groups():
+    """Runs made with other overlays are named by those overlays (not by the fields they
+    set); a field appears only where a run's own presets do not explain it (issue 25)."""
+    from skimo_cli.sweep.report import group_labels
+
+    presets = [
+        _preset(["maze_near"]),
+        _preset(["maze_near", "paper_literal"]),  # changes many fields: named by the overlay
+        _preset(["maze_near"], ["rl.use_cem=false"]),  # a --set on top
+        _preset([]),  # the paper's goal: the base preset alone
+    ]
+    assert group_labels(presets) == [
+        "maze_near",
+        "maze_near + paper_literal",
+        "maze_near, use_cem=false",
+        "maze",
+    ]
+    # the same presets: only the differing fields, by their shortest unambiguous names
+    same = [_preset([], ["env.goal=[18,18]", "rl.alpha=0.1"]), _preset([], ["env.goal=[16,24]"])]
+    assert group_labels(same) == ["goal=[18, 18], alpha=0.1", "goal=[16, 24], alpha=1"]
+    # overlays every run shares are not mentioned (the base names the run with no other)
+    shared = [_preset(["debug", "maze_near"]), _preset(["debug", "maze_near", "paper_literal"])]
+    assert group_labels(shared) == ["maze", "paper_literal"]
+    # one differing field keeps its full name, as `skimo ablate --param` labels cells
+    one = [_preset([], ["rl.planning_horizon=1"]), _preset([], ["rl.planning_horizon=2"])]
+    assert group_labels(one) == ["rl.planning_horizon=1", "rl.planning_horizon=2"]
+
+
+def test_the_legend_fits_inside_the_figure_with_many_long_labels():
+    from skimo_cli.sweep.report import _plt, curves_figure
+
+    labels = [
+        f"maze_near + paper_literal, use_cem=false, warmup_update_burst=false, n={i}"
+        for i in range(9)
+    ]
+    pts = [(1000 * k, 0.1 * k, 0.05, 1) for k in range(10)]
+    data = {g: {"train": pts, "eval": pts} for g in labels}
+    fig, _top = curves_figure(data, labels, "success", "a title")
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    (legend,) = fig.legends
+    box, page = legend.get_window_extent(renderer), fig.bbox
+    assert box.x0 >= page.x0 and box.x1 <= page.x1 and box.y0 >= page.y0 and box.y1 <= page.y1
+    assert len(legend.get_texts()) == len(labels)  # one entry per group, not per panel
+    for ax in fig.axes:  # and it overlaps no panel
+        assert ax.get_window_extent(renderer).y0 > box.y1
+    _plt().close(fig)

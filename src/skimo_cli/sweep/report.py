@@ -140,24 +140,93 @@ def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 def _format(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
+    if isinstance(v, float):
+        return f"{v:g}"
+    if isinstance(v, str) and v.startswith("["):  # a list, flattened to JSON: [18, 18]
+        try:
+            items = json.loads(v)
+        except ValueError:
+            return v
+        if isinstance(items, list):
+            return "[" + ", ".join(_format(x) for x in items) + "]"
     return "null" if v is None else str(v)
 
 
-def group_runs(runs: list[RunData]) -> list[GroupData]:
-    """Group runs by the preset fields that differ between them (seed aside)."""
-    flats = [_flatten(r.preset) for r in runs]
+def _same(a: Any, b: Any) -> bool:
+    return json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str)
+
+
+def _resolved(preset: dict[str, Any]) -> dict[str, Any] | None:
+    """The flat preset a run's base preset and overlays give without any --set (None when they
+    no longer resolve, e.g. an overlay renamed since)."""
+    from skimo_cli.errors import SkimoError
+    from skimo_cli.presets import load_preset
+
+    try:
+        got = load_preset(str(preset.get("name")), list(preset.get("overlays") or []), [])
+    except (SkimoError, OSError, ValueError):
+        return None
+    return _flatten(got.model_dump(mode="json"))
+
+
+def _short_names(keys: list[str]) -> dict[str, str]:
+    """Each dotted field by its shortest dotted suffix that no other key in ``keys`` shares."""
+    out = {}
+    for k in keys:
+        parts = k.split(".")
+        for n in range(1, len(parts) + 1):
+            cand = ".".join(parts[-n:])
+            if not any(o != k and (o == cand or o.endswith("." + cand)) for o in keys):
+                out[k] = cand
+                break
+        else:
+            out[k] = k
+    return out
+
+
+def group_labels(presets: list[dict[str, Any]]) -> list[str]:
+    """One label per run naming only what differs between the runs (seed aside).
+
+    When the runs were made with different base presets or overlays, those name them
+    ("kitchen", "maze_near + paper_literal"; a base or overlays every run shares are left
+    out), and a differing field is added to a run's label only where its value is not the one
+    the run's own presets give (a --set, or a default changed since the run). Otherwise the
+    differing fields name every run. A single differing field goes by its full name
+    ("rl.planning_horizon=2", as ablate's cells), several by their shortest unambiguous dotted
+    suffixes ("goal=[18, 18], alpha=0.1").
+    """
+    flats = [_flatten(p) for p in presets]
     keys = sorted({k for f in flats for k in f})
     varying = [
         k
         for k in keys
-        if k != "seed"
+        if k not in ("seed", "overlays", "name")
         and len({json.dumps(f.get(k), sort_keys=True, default=str) for f in flats}) > 1
     ]
+    bases = [str(p.get("name", "runs")) for p in presets]
+    overlays = [list(p.get("overlays") or []) for p in presets]
+    shared = set.intersection(*(set(o) for o in overlays)) if overlays else set()
+    named = [
+        [b, *(o for o in ov if o not in shared)] for b, ov in zip(bases, overlays, strict=True)
+    ]
+    by_preset = len({tuple(n) for n in named}) > 1
+    resolved = [_resolved(p) for p in presets] if by_preset else [None] * len(presets)
+    # one field: its full name, as `skimo ablate --param` labels its cells; several: short ones
+    short = {k: k for k in varying} if len(varying) == 1 else _short_names(varying)
+    drop_base = len(set(bases)) == 1
+    labels = []
+    for n, flat, own in zip(named, flats, resolved, strict=True):
+        head = (" + ".join(n[1:] if drop_base else n) or n[0]) if by_preset else ""
+        shown = [k for k in varying if own is None or not _same(flat.get(k), own.get(k))]
+        fields = ", ".join(f"{short[k]}={_format(flat.get(k))}" for k in shown)
+        labels.append(", ".join(x for x in (head, fields) if x) or n[0])
+    return labels
+
+
+def group_runs(runs: list[RunData]) -> list[GroupData]:
+    """Group runs by what differs between them (seed aside): :func:`group_labels`."""
     groups: dict[str, GroupData] = {}
-    for run, flat in zip(runs, flats, strict=True):
-        label = ", ".join(f"{k}={_format(flat.get(k))}" for k in varying) or str(
-            run.preset.get("name", "runs")
-        )
+    for run, label in zip(runs, group_labels([r.preset for r in runs]), strict=True):
         groups.setdefault(label, GroupData(label)).runs.append(run)
     for g in groups.values():
         g.runs.sort(key=lambda r: r.seed)
@@ -339,11 +408,12 @@ def _plt():
     return plt
 
 
-def _save(fig: Any, path: Path, top: float = 1.0) -> None:
+def _save(fig: Any, path: Path, top: float = 1.0, *, laid_out: bool = False) -> None:
     from skimo_cli.fsutil import atomic_write_bytes
 
     buf = io.BytesIO()
-    fig.tight_layout(rect=(0, 0, 1, top))  # leave room for a suptitle
+    if not laid_out:
+        fig.tight_layout(rect=(0, 0, 1, top))  # leave room for a suptitle
     fig.savefig(buf, format="png")
     _plt().close(fig)
     atomic_write_bytes(path, buf.getvalue())
@@ -360,6 +430,18 @@ def _x_scale(top: float) -> tuple[float, str]:
 def curves_png(
     path: Path, data: dict[str, dict[str, list]], order: list[str], metric: str, title: str
 ) -> None:
+    fig, top = curves_figure(data, order, metric, title)
+    _save(fig, path, top=top, laid_out=True)
+
+
+LEGEND_WRAP = 38  # characters per legend line
+
+
+def curves_figure(
+    data: dict[str, dict[str, list]], order: list[str], metric: str, title: str
+) -> tuple[Any, float]:
+    """The curves figure, laid out: one legend for all panels below them, inside the figure,
+    labels wrapped (a group label can name several fields). Returns (figure, top margin)."""
     plt = _plt()
     has_eval = any(data[g]["eval"] for g in order)
     panels = [("train", "training episodes (EMA 0.99)")] + (
@@ -377,7 +459,10 @@ def curves_png(
             m = [p[1] for p in pts]
             s = [p[2] for p in pts]
             color = f"C{i % 10}"
-            ax.plot(xs, m, "-" if series == "train" else "--", color=color, lw=2, label=g)
+            label = (
+                textwrap.fill(g, LEGEND_WRAP) if series == "train" or not data[g]["train"] else None
+            )
+            ax.plot(xs, m, "-" if series == "train" else "--", color=color, lw=2, label=label)
             ax.fill_between(xs, [a - b for a, b in zip(m, s, strict=True)],
                             [a + b for a, b in zip(m, s, strict=True)], color=color, alpha=0.15)  # fmt: skip
         ax.grid(visible=True, which="major", color="lightgray", linestyle="--")
@@ -386,10 +471,28 @@ def curves_png(
         if metric == "success":
             ax.set_ylim(-0.02, 1.02)
         ax.set_title(panel_title, fontsize=10)
-        ax.legend(fontsize=8, loc="best")
+    handles, labels = [], []
+    for ax in axes[0]:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
+    ncol = max(1, min(len(labels), len(panels) * 2))
+    rows = math.ceil(len(labels) / ncol)
+    lines = sum(
+        max(lab.count("\n") + 1 for lab in labels[r * ncol : (r + 1) * ncol]) for r in range(rows)
+    )
+    legend_h = (0.35 + 0.17 * lines) if labels else 0.0  # inches: 8-pt lines and padding
+    fig.set_size_inches(fig.get_figwidth(), fig.get_figheight() + legend_h)
+    bottom = legend_h / fig.get_figheight()
+    if labels:
+        fig.legend(handles, labels, loc="lower center", ncol=ncol, fontsize=8, frameon=False,
+                   bbox_to_anchor=(0.5, 0.0))  # fmt: skip
     if title:
         fig.suptitle(title, fontsize=11)
-    _save(fig, path, top=0.93 if title else 1.0)
+    top = 1.0 - 0.35 / fig.get_figheight() if title else 1.0
+    fig.tight_layout(rect=(0, bottom, 1, top))
+    return fig, top
 
 
 def _task_positions(preset: dict[str, Any]) -> tuple[Any, Any]:
