@@ -1406,6 +1406,9 @@ def _prior_diagnostics(
             wins = sum(bool(r["success"]) for r in results)
             title = f"skill prior, {len(results)} episodes, {wins} reached the goal"
             paths = [np.asarray(p) for p in positions]
+            from skimo_cli.data.maze_coverage import cell_coverage
+
+            extra["coverage"] = cell_coverage(np.concatenate(paths))  # free cells the prior visits
             maze_coverage_png(out / "coverage.png", [(title, paths, goal, start)],
                               "pre-trained skill prior + decoder: early episodes light (goal: red circle)")  # fmt: skip
             extra["coverage_png"] = str(out / "coverage.png")

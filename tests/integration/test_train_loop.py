@@ -234,6 +234,8 @@ def test_eval_prior_on_a_pretraining_run(tmp_path, pretrained):
         assert np.isfinite(lat[key]) and lat[key] >= 0, key
     assert lat["windows"] > 0 and lat["pos_error_vs_data"] >= 0
     assert Path(rep["coverage_png"]).is_file()
+    cov = rep["coverage"]  # free cells the prior's episodes pass through
+    assert 1 <= cov["cells_visited"] <= cov["free_cells"] == 1182 and cov["outside"] == 0
     # seeded: the same episodes again (prior samples from the evaluation seed)
     again = json.loads(runner.invoke(app, args).stdout)
     assert again["per_episode"] == rep["per_episode"]

@@ -38,6 +38,13 @@ def maze_cell_coverage(dataset: Dataset) -> dict[str, Any]:
     obs = np.asarray(dataset.observations)
     if obs.ndim != 2 or obs.shape[1] < 2:
         raise DataError(f"maze coverage needs observations [S, >=2], got shape {obs.shape}")
+    return cell_coverage(obs[:, :2])
+
+
+def cell_coverage(positions: Any) -> dict[str, Any]:
+    """:func:`maze_cell_coverage` of positions ``[S, 2]`` (D4RL coordinates), e.g. the paths of
+    evaluation episodes (``skimo eval --policy prior``)."""
+    obs = np.asarray(positions).reshape(-1, 2)
     walls = maze_walls()
     h, w = walls.shape
     cells = np.floor(obs[:, :2].astype(np.float64) + _CELL_OFFSET).astype(np.int64)

@@ -106,9 +106,15 @@ def eval_(
             f"reached in any order per episode; reached: {top or 'none'}; first: {first}"
         )  # fmt: skip
     if "distance_min_mean" in report:
+        cov = report.get("coverage")
+        seen = (
+            f"; the episodes visit {cov['cells_visited']} of {cov['free_cells']} free cells"
+            if cov
+            else ""
+        )
         con.print(
             f"goal {report.get('goal')}: closest {report['distance_min_mean']:.2f}, "
-            f"final {report['distance_final_mean']:.2f} (mean over episodes)"
+            f"final {report['distance_final_mean']:.2f} (mean over episodes){seen}"
         )
     lat = report.get("latent_error")
     if isinstance(lat, dict) and "offline_posterior" in lat:
