@@ -13,7 +13,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from typer.testing import CliRunner
 
-from skimo_cli import api
+from skimo_cli import api, jobs
 from skimo_cli.cli.app import app
 from skimo_cli.engine.checkpoint import load_checkpoint
 from skimo_cli.engine.skillfile import load_skill_file, read_metadata
@@ -269,7 +269,7 @@ def test_shipped_skills_are_used_when_no_run_fits_and_said_so(pre, tmp_path, mon
     index = {"skills": {"maze-debug": {"file": "maze-debug.safetensors", "sha256": made["sha256"],
                                        "env": "maze", "preset": ckpt["preset"], "updates": 4}}}  # fmt: skip
     (folder / "index.json").write_text(json.dumps(index))
-    monkeypatch.setattr(api, "shipped_dir", lambda: folder)
+    monkeypatch.setattr(jobs, "shipped_dir", lambda: folder)
     listed = json.loads(runner.invoke(app, ["pretrain", "shipped", "--json"]).stdout)
     assert [(e["name"], e["ok"]) for e in listed["skills"]] == [("maze-debug", True)]
     args = ["train", "--preset", "maze", "--preset", "debug", *TINY[4:], *RL_TINY, "--steps", "100",

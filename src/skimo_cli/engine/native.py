@@ -202,11 +202,11 @@ def _self_check(lib: ctypes.CDLL) -> str | None:
         worst = float((stats[:3] - ref).abs().max())
         return f"the MC-KL round trip differs from PyTorch by {worst:.3g}"
     # the KL's noise: 100 normals of one key against the PyTorch-ops implementation
-    from skimo_cli.engine import distributions  # (imports this module: only at call time)
+    from skimo_cli.engine.philox import philox_normal
 
     key, z = 0x0123456789ABCDEF, torch.empty(100)
     lib.skimo_kl_normal(key & 0xFFFFFFFF, key >> 32, 100, z.data_ptr())
-    if not torch.allclose(z, distributions.philox_normal(key, 100, "cpu"), rtol=1e-5, atol=1e-5):
+    if not torch.allclose(z, philox_normal(key, 100, "cpu"), rtol=1e-5, atol=1e-5):
         return "the KL noise generator differs from its PyTorch-ops definition"
     return None
 

@@ -2,7 +2,7 @@
 
 :func:`run_cell` does one cell from a plain JSON-able spec: it re-checks the cell's directory,
 skips a finished run, resumes an unfinished one or starts a fresh one through
-:func:`skimo_cli.api.pretrain` / :func:`skimo_cli.api.train`, and records how it ended in
+:func:`skimo_cli.jobs.pretrain` / :func:`skimo_cli.jobs.train`, and records how it ended in
 ``<cell dir>/cell.json``. Every error becomes a ``failed`` result (with its message and exit
 code); nothing propagates, so one bad cell never stops the others.
 
@@ -172,7 +172,7 @@ def run_cell(spec: dict[str, Any]) -> dict[str, Any]:
 
 
 def _run_cell(spec: dict[str, Any], runs_dir: Path) -> dict[str, Any]:
-    from skimo_cli import api
+    from skimo_cli import jobs  # the engine entry points (not the CLI door: no import circle)
 
     cell = _as_cell(spec)
     state = inspect_cell(runs_dir, cell, check_live=False)
@@ -185,10 +185,10 @@ def _run_cell(spec: dict[str, Any], runs_dir: Path) -> dict[str, Any]:
 
         hooks = PretrainHooks(should_stop=should_stop)
         if resume is not None:
-            summary = api.pretrain(presets=[], sets=[], device=spec["device"], data_dir=spec["data_dir"],
+            summary = jobs.pretrain(presets=[], sets=[], device=spec["device"], data_dir=spec["data_dir"],
                                    resume=resume, argv=spec["argv"], hooks=hooks)  # fmt: skip
         else:
-            summary = api.pretrain(
+            summary = jobs.pretrain(
                 presets=spec["presets"], sets=spec["sets"], steps=spec["steps"], device=spec["device"],
                 data_dir=spec["data_dir"], runs_dir=str(runs_dir), argv=spec["argv"], hooks=hooks,
             )  # fmt: skip
@@ -199,7 +199,7 @@ def _run_cell(spec: dict[str, Any], runs_dir: Path) -> dict[str, Any]:
 
     train_hooks = TrainHooks(should_stop=should_stop)
     if resume is not None:
-        res = api.train(
+        res = jobs.train(
             presets=[],
             sets=[],
             device=spec["device"],
@@ -213,7 +213,7 @@ def _run_cell(spec: dict[str, Any], runs_dir: Path) -> dict[str, Any]:
             pre = spec["pretraining"]
             pcell = PretrainCell(pre["id"], pre["label"], pre["runs_dir"], [], None, pre["expect"])
             pretrained = str(find_cell_run(Path(pre["runs_dir"]), pcell))
-        res = api.train(
+        res = jobs.train(
             presets=spec["presets"], sets=spec["sets"], pretrained=pretrained, seed=spec["seed"],
             steps=spec["steps"], device=spec["device"], runs_dir=str(runs_dir), argv=spec["argv"],
             hooks=train_hooks,

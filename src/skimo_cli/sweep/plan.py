@@ -455,7 +455,7 @@ def _external_pretrained(
     given: str, base: str, overlays: list[str], sets: list[str]
 ) -> dict[str, str]:
     """Check ``--pretrained`` fits the cells (architecture, env dims, dataset) before anything runs."""
-    from skimo_cli.api import load_pretrained
+    from skimo_cli.jobs import load_pretrained
     from skimo_cli.presets import load_preset
 
     ckpt = load_pretrained(Path(given).expanduser(), load_preset(base, overlays, sets))
