@@ -233,6 +233,15 @@ def test_eval_prior_on_a_pretraining_run(tmp_path, pretrained):
     for key in ("offline_posterior", "env_posterior", "env_prior", "env_prior_rho_sum"):
         assert np.isfinite(lat[key]) and lat[key] >= 0, key
     assert lat["windows"] > 0 and lat["pos_error_vs_data"] >= 0
+    # the scale of the latent and the errors relative to it (issue 26 item 4)
+    assert lat["target_var"] > 0
+    assert np.isclose(lat["offline_posterior_rel"], lat["offline_posterior"] / lat["target_var"])
+    for kind in ("posterior", "prior", "prior_mode"):
+        err = lat[f"env_{kind}_same_start"]
+        assert np.isclose(lat[f"env_{kind}_same_start_rel"], err / lat["target_var"])
+        assert lat[f"env_{kind}_pos_error"] >= 0 and lat[f"env_{kind}_moved"] >= 0
+    assert lat["decoder_pos_error"] >= 0
+    assert lat["prior_nn_distance"] > 0 and lat["posterior_nn_distance"] >= 0
     assert Path(rep["coverage_png"]).is_file()
     cov = rep["coverage"]  # free cells the prior's episodes pass through
     assert 1 <= cov["cells_visited"] <= cov["free_cells"] == 1182 and cov["outside"] == 0

@@ -45,7 +45,14 @@ def test_which_fields_need_their_own_pretraining():
             assert own, key
         elif section == "pretrain":
             assert own == (
-                leaf not in {"log_every", "val_every", "checkpoint_every", "log_windows"}
+                leaf
+                not in {
+                    "log_every",
+                    "val_every",
+                    "checkpoint_every",
+                    "checkpoint_minutes",
+                    "log_windows",
+                }
             ), key
         elif section in ("rl", "cem", "eval"):
             assert not own, key

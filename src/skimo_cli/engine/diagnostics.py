@@ -18,6 +18,20 @@ the same quantity, mean over latent dimensions of (D(E(s_0), z) - E^-(s_H))^2, i
 It also reports the N-skill rho-weighted sum (the form of the downstream consistency term,
 algorithm.md §3.2) for offline windows (posterior skills) and for chained prior skills in the
 environment, so the downstream number can be read against both.
+
+To tell *why* an error grows over a pre-training (issue 26), it adds
+
+* ``target_var``: the latent scale, mean over dimensions of the variance of E^-(s) over the
+  windows' states, and each error divided by it (``*_rel``): a latent that spreads out makes
+  the squared error grow without any prediction getting worse;
+* ``env_prior_mode``: the error for the prior's mode tanh(mu_p) instead of a sample, and the
+  Maze position errors in cells of the decoded prediction O(D(E(s_0), z)) against where the
+  skill really went, for posterior, prior-sampled and prior-mode skills
+  (``*_pos_error``; ``decoder_pos_error`` is O(E(s)) against s itself, the floor), and how
+  far each kind of skill moves the agent (``*_moved``);
+* ``prior_nn_distance``: the distance of a prior sample to the nearest posterior skill of the
+  windows, beside ``posterior_nn_distance``, the posterior skills' own nearest-neighbour
+  distance: whether the prior's samples leave the skills D was trained on.
 """
 
 from __future__ import annotations
@@ -45,6 +59,13 @@ def _run_skill(env: Any, model: SkiMoModel, obs: np.ndarray, z: torch.Tensor, bi
         if terminated or truncated:
             return obs, True
     return obs, False
+
+
+def _decode_obs(model: SkiMoModel, h: torch.Tensor) -> np.ndarray:
+    """O's mean for latents ``h``, in observation units (Maze: D4RL cells and velocity)."""
+    mean, _std = model.decode(h)
+    norm = model.normalizer
+    return ((mean - norm.shift) / norm.scale if norm.enabled else mean).numpy()
 
 
 def _set_start(env: Any, obs: np.ndarray, seed: int) -> np.ndarray | None:
@@ -87,14 +108,30 @@ def skill_latent_errors(
         h = model.world.next(h, z_post[:, t])
         per_t.append(_latent_mse(model, h, obs[:, (t + 1) * big_h]))
     offline = torch.stack(per_t, dim=1)  # [B, N]
+    target = model.encode_target(obs[:, ::big_h].reshape(-1, obs.shape[-1]))
+    target_var = float(target.var(0).mean())
     out: dict[str, Any] = {
         "windows": int(b),
         "offline_posterior": float(offline[:, 0].mean()),
         "offline_posterior_rho_sum": float((offline * rho_t).sum(1).mean()),
+        "target_var": target_var,
+        "offline_posterior_rel": float(offline[:, 0].mean()) / max(target_var, 1e-12),
     }
+    # where the prior's samples lie against the posterior skills D was trained on
+    flat_post = z_post.reshape(-1, z_post.shape[-1])
+    d_post = torch.cdist(flat_post, flat_post)
+    d_post.fill_diagonal_(float("inf"))
+    prior0 = model.skill_prior(model.encode(obs[:, 0]))
+    z_prior0 = prior0.rsample(generator)  # [B, Z]
+    out["posterior_nn_distance"] = float(d_post.min(1).values.mean())
+    out["prior_nn_distance"] = float(torch.cdist(z_prior0, flat_post).min(1).values.mean())
 
     # 2. and 3. in the environment, from each window's first state
     env_post, env_prior, pos_err, chained = [], [], [], []
+    kinds: dict[str, dict[str, list[float]]] = {
+        k: {"err": [], "pos": [], "moved": []} for k in ("posterior", "prior", "prior_mode")
+    }
+    recon: list[float] = []  # O(E(s)) against s itself: the decoder's own floor, in cells
     for i in range(b):
         s0 = _set_start(env, obs[i, 0].numpy(), seed + i)
         if s0 is None:
@@ -104,6 +141,24 @@ def skill_latent_errors(
         pred = model.world.next(h0, z_post[i, 0][None])
         env_post.append(float(_latent_mse(model, pred, torch.as_tensor(s_h, dtype=torch.float32)[None])))  # fmt: skip
         pos_err.append(float(np.linalg.norm(np.asarray(s_h[:2]) - obs[i, big_h, :2].numpy())))
+        # one skill of each kind from s0: latent error, decoded position error, distance moved
+        for kind, z in (
+            ("posterior", z_post[i, 0]),
+            ("prior", z_prior0[i]),
+            ("prior_mode", prior0.mode[i]),
+        ):
+            s0 = _set_start(env, obs[i, 0].numpy(), seed + i)
+            s_end, _ = _run_skill(env, model, s0, z, big_h)
+            h_pred = model.world.next(h0, z[None])
+            real = torch.as_tensor(s_end, dtype=torch.float32)[None]
+            kinds[kind]["err"].append(float(_latent_mse(model, h_pred, real)))
+            decoded = _decode_obs(model, h_pred)[0]
+            kinds[kind]["pos"].append(float(np.linalg.norm(decoded[:2] - np.asarray(s_end[:2]))))
+            kinds[kind]["moved"].append(float(np.linalg.norm(np.asarray(s_end[:2]) - s0[:2])))
+            if kind == "posterior":
+                own = _decode_obs(model, model.encode(real))[0]
+                recon.append(float(np.linalg.norm(own[:2] - np.asarray(s_end[:2]))))
+        s0 = _set_start(env, obs[i, 0].numpy(), seed + i)
         # prior skills, chained over N skills like a downstream window at the end of warm-up
         s, hp, total = s0, h0, 0.0
         for t in range(n):
@@ -127,6 +182,14 @@ def skill_latent_errors(
                 "pos_error_vs_data": float(np.mean(pos_err)),
             }
         )
+        for kind, got in kinds.items():
+            err = float(np.mean(got["err"]))
+            key = "env_posterior_same_start" if kind == "posterior" else f"env_{kind}_same_start"
+            out[key] = err
+            out[f"{key}_rel"] = err / max(target_var, 1e-12)
+            out[f"env_{kind}_pos_error"] = float(np.mean(got["pos"]))
+            out[f"env_{kind}_moved"] = float(np.mean(got["moved"]))
+        out["decoder_pos_error"] = float(np.mean(recon))
     else:
         out["env"] = "skipped: this environment cannot be set to an offline state"
     return out

@@ -92,11 +92,13 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
 
 # Which fields change what pre-training learns (and so need a pre-training per value):
 # every model.* field (architecture; the train preset must match the checkpoint there), every
-# pretrain.* field except the four that only decide logging, and the env.* fields that pick the
+# pretrain.* field except the five that only decide logging and checkpoints, and the env.* fields that pick the
 # data or change how pre-training reads it. rl.*, cem.*, eval.* and the other env.* fields
 # (gym id, episode length, tasks, reward) act only downstream: their values share one.
 PRETRAIN_ENV_FIELDS = frozenset({"kind", "dataset", "obs_dim", "action_dim", "state_normalization"})
-PRETRAIN_LOGGING_FIELDS = frozenset({"log_every", "val_every", "checkpoint_every", "log_windows"})
+PRETRAIN_LOGGING_FIELDS = frozenset(
+    {"log_every", "val_every", "checkpoint_every", "checkpoint_minutes", "log_windows"}
+)
 _NOT_SWEEPABLE = {
     "seed": "seeds are swept with --seeds K (train seeds 0..K-1)",
     "name": "the preset name is not a hyperparameter",

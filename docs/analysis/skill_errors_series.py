@@ -1,0 +1,106 @@
+"""The skill dynamics' errors on posterior and prior skills over a pre-training's checkpoints
+(issue 26 item 4: does the error on prior skills keep growing, and why?).
+
+For each checkpoint ``step_*.pt`` of RUN (every ``--every``-th one, or ``--steps``): the
+measurements of :func:`skimo_cli.engine.diagnostics.skill_latent_errors` on fixed validation
+windows (latent errors, their ratio to the latent's spread, decoded position errors in cells,
+how far skills move, the prior samples' distance to the posterior skills) and the run's
+validation line and skill statistics at that step. Writes JSON lines and prints a table.
+
+    python docs/analysis/skill_errors_series.py RUN --data-dir DATA --every 100 \\
+        --out docs/runs/issue26/skill_errors.jsonl
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+from skimo_cli.data.formats import load_dataset
+from skimo_cli.engine.checkpoint import load_checkpoint
+from skimo_cli.engine.diagnostics import skill_latent_errors
+from skimo_cli.engine.replay import WindowSampler, split_indices
+from skimo_cli.engine.world_model import build_model
+from skimo_cli.envs.factory import make_env
+from skimo_cli.presets import preset_from_dict
+from skimo_cli.runlog.metrics import read_metrics
+
+SHOWN = (
+    "target_var", "offline_posterior", "offline_posterior_rel", "env_posterior_same_start_rel",
+    "env_prior_same_start_rel", "env_prior_mode_same_start_rel", "env_posterior_pos_error",
+    "env_prior_pos_error", "env_prior_mode_pos_error", "decoder_pos_error", "env_posterior_moved",
+    "env_prior_moved",
+    "posterior_nn_distance", "prior_nn_distance",
+)  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("run")
+    ap.add_argument("--data-dir", required=True)
+    ap.add_argument("--every", type=int, default=1, help="every k-th checkpoint")
+    ap.add_argument("--steps", default="", help="comma-separated steps instead of --every")
+    ap.add_argument("--windows", type=int, default=64)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args(argv)
+    run = Path(a.run)
+    files = sorted((run / "checkpoints").glob("step_*.pt"))
+    if a.steps:
+        wanted = {int(s) for s in a.steps.split(",")}
+        files = [f for f in files if int(f.stem.split("_")[1]) in wanted]
+    else:
+        files = files[:: a.every]
+    vals = {m["step"]: m for m in read_metrics(run) if m.get("phase") == "val"}
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rows = []
+    with out.open("w", encoding="utf-8") as f:
+        for file in files:
+            ckpt = load_checkpoint(file, kind="pretrain")
+            preset = preset_from_dict(ckpt["preset"], source=str(file))
+            model = build_model(preset)
+            model.load_state_dict(ckpt["state"]["model"])
+            model.eval()
+            ds = load_dataset(Path(a.data_dir) / preset.env.dataset)
+            _, val_idx = split_indices(ds.num_trajectories, preset.pretrain.val_fraction)
+            windows = WindowSampler(ds, val_idx, preset.window_length, name="diag").fixed(
+                a.windows, a.seed
+            )
+            env = make_env(preset)
+            try:
+                rep = skill_latent_errors(
+                    model, env, {k: torch.from_numpy(v) for k, v in windows.items()},
+                    rho=preset.pretrain.rho, seed=a.seed,
+                    generator=torch.Generator().manual_seed(a.seed),
+                )  # fmt: skip
+            finally:
+                env.close()
+            step = int(ckpt["step"])
+            val = vals.get(step, {})
+            rep.update(step=step, updates=int(ckpt["state"]["num_updates"]))
+            for k in (
+                "skill/posterior_std",
+                "skill/prior_std",
+                "loss/prior_kl",
+                "loss/consistency",
+            ):
+                if k in val:
+                    rep[f"val/{k}"] = val[k]
+            f.write(json.dumps(rep) + "\n")
+            f.flush()
+            rows.append(rep)
+            print(json.dumps({k: rep.get(k) for k in ("step", *SHOWN)}), flush=True)
+    cols = ["step", "updates", *SHOWN, "val/skill/posterior_std", "val/skill/prior_std"]
+    print("| " + " | ".join(cols) + " |")
+    print("|" + "---|" * len(cols))
+    for r in rows:
+        print("| " + " | ".join(f"{r[c]:.4g}" if isinstance(r.get(c), float) else str(r.get(c, "-")) for c in cols) + " |")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
