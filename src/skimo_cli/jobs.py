@@ -368,16 +368,17 @@ def shipped_skills() -> dict[str, Any]:
 def shipped_skill_for(preset: Any) -> Path | None:
     """The first sound shipped skill file whose recorded preset fits ``preset`` (model fields,
     environment dimensions and dataset, as for any pre-training), else None."""
-    from skimo_cli.presets.compare import pretrained_mismatch
+    from skimo_cli.presets.compare import method_mismatch, pretrained_mismatch
 
     ours = preset.model_dump(mode="json")
     for entry in shipped_skills()["skills"]:
         if not entry["ok"] or entry.get("env") not in (None, preset.env.dataset):
             continue
         theirs = entry.get("preset")
-        if isinstance(theirs, dict) and not pretrained_mismatch(
-            as_schema_dict(theirs, entry["path"]), ours
-        ):
+        if not isinstance(theirs, dict):
+            continue
+        theirs = as_schema_dict(theirs, entry["path"])
+        if not pretrained_mismatch(theirs, ours) and not method_mismatch(theirs, ours):
             return Path(entry["path"])
     return None
 
@@ -404,8 +405,9 @@ def find_pretrained(preset_name: str, runs_dir: str | None, preset: Any = None) 
     """The newest *finished* pre-training run of ``preset_name`` under the runs root.
 
     With ``preset`` (the downstream run's), the newest one whose recorded preset fits it
-    (environment dimensions, dataset, every model field); when none fits, the error names each
-    run skipped and why.
+    (environment dimensions, dataset, every model field, and the method: SkiMo's joint
+    pre-training or SPiRL's skills and prior only, ``compare.method_mismatch``); when none fits,
+    the error names each run skipped and why.
     """
     import json
 
@@ -413,7 +415,12 @@ def find_pretrained(preset_name: str, runs_dir: str | None, preset: Any = None) 
 
     from skimo_cli.errors import CheckpointError
     from skimo_cli.paths import runs_root
-    from skimo_cli.presets.compare import preset_flags, preset_label, pretrained_mismatch
+    from skimo_cli.presets.compare import (
+        method_mismatch,
+        preset_flags,
+        preset_label,
+        pretrained_mismatch,
+    )
     from skimo_cli.runlog.rundir import CONFIG
 
     root = runs_root(runs_dir) / preset_name
@@ -443,7 +450,8 @@ def find_pretrained(preset_name: str, runs_dir: str | None, preset: Any = None) 
             skipped.append(f"{run.name} ({CONFIG} is not a preset)")
             continue
         theirs = as_schema_dict(raw, str(run / CONFIG))
-        problems = pretrained_mismatch(theirs, ours)
+        # the architecture, and the method: SkiMo never picks SPiRL's model-free skills
+        problems = pretrained_mismatch(theirs, ours) + method_mismatch(theirs, ours)
         if not problems:
             return run
         more = f" (+{len(problems) - 2} more)" if len(problems) > 2 else ""

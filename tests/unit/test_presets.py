@@ -302,3 +302,33 @@ def test_booleans_are_not_numbers(expr):
         load_preset("maze", [], [expr])
     assert exc.value.problems and "boolean" in exc.value.problems[0]
     assert exc.value.problems[0].startswith(f"maze: {expr.split('=')[0]}:")
+
+
+def test_the_spirl_overlay_gives_spirls_settings_per_environment():
+    """presets/spirl.yaml (issue 27): algorithm.md §10's stand-in, SPiRL's SAC values where §10
+    is silent (SkiMo's spirl_agent.py: target divergence 10 on Maze, 5 on Kitchen)."""
+    maze = load_preset("maze", ["spirl"])
+    assert (
+        maze.pretrain.joint_training,
+        maze.pretrain.recon_coef,
+        maze.pretrain.consistency_coef,
+    ) == (False, 0.0, 0.0)
+    assert maze.rl.sac and not maze.rl.use_cem and maze.rl.prior_reg_critic
+    assert maze.rl.planning_horizon == 1 and maze.rl.target_divergence == 10.0
+    assert (maze.rl.batch_size, maze.rl.sac_critic_hidden_dim, maze.rl.sac_critic_layers) == (
+        128,
+        256,
+        2,
+    )
+    assert (maze.rl.actor_lr, maze.rl.model_lr, maze.rl.alpha_lr, maze.rl.target_tau) == (
+        3e-4,
+        3e-4,
+        3e-4,
+        5e-3,
+    )
+    kitchen = load_preset("kitchen", ["spirl"])
+    assert kitchen.rl.target_divergence == 5.0 and kitchen.rl.alpha_lr == 3e-4  # tuned, not fixed
+    assert (kitchen.rl.batch_size, kitchen.rl.sac_critic_layers) == (256, 5)
+    assert load_preset("misaligned_kitchen", ["spirl"]).rl.target_divergence == 5.0
+    with pytest.raises(PresetError, match="applies to"):
+        load_preset("calvin", ["spirl"])

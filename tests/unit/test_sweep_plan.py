@@ -227,3 +227,21 @@ def test_a_ray_address_that_does_not_answer_fails_at_once():
     with pytest.raises(EnvironmentSetupError, match=f"nothing answers at 127.0.0.1:{port}"):
         _check_reachable(f"127.0.0.1:{port}")
     _check_reachable("auto")  # resolved by Ray itself
+
+
+def test_the_spirl_method_is_a_variant_with_its_own_pretraining(data, tmp_path):
+    """`skimo ablate --variant skimo,spirl` (issue 27): SPiRL's cells carry the fields
+    presets/spirl.yaml changes on the sweep's presets and get a pre-training of their own."""
+    plan = _plan(data, tmp_path / "o", presets=["maze", "maze_near"], variants=["skimo", "spirl"])
+    assert [p.id for p in plan.pretrainings] == ["pretrain/shared", "pretrain/spirl"]
+    spirl = next(c for c in plan.cells if c.label == "spirl").expect
+    assert spirl["rl"]["sac"] is True and spirl["rl"]["use_cem"] is False
+    assert spirl["rl"]["target_divergence"] == 10.0 and spirl["rl"]["sac_critic_layers"] == 2
+    assert spirl["env"]["goal"] == [16.0, 24.0]  # the sweep's own overlays stay
+    pre = plan.pretrainings[1].expect["pretrain"]
+    assert pre["joint_training"] is False and pre["recon_coef"] == pre["consistency_coef"] == 0
+    # a --set of the sweep wins over the method's value, as for any variant
+    sets = sp.method_sets("maze", [], ["rl.batch_size=64"], "spirl")
+    assert not any(s.startswith("rl.batch_size=") for s in sets) and "rl.sac=true" in sets
+    with pytest.raises(UsageError, match="spirl"):
+        _plan(data, tmp_path / "o", variants=["spirll"])

@@ -364,11 +364,13 @@ OBSERVATION_CRITIC_SEED_OFFSET = 7919  # the SAC critic's generator: preset.seed
 
 def build_observation_critic(preset: Preset, *, seed: int | None = None) -> Critic:
     """SkiMo + SAC's twin Q (algorithm.md §10): Critic(E=2) on [preprocess(s); z] with the
-    preset's sizes, freshly initialised from ``torch.Generator().manual_seed(seed)`` (default
+    preset's sizes (``rl.sac_critic_hidden_dim`` / ``rl.sac_critic_layers`` when set, else the
+    model's), freshly initialised from ``torch.Generator().manual_seed(seed)`` (default
     ``preset.seed + OBSERVATION_CRITIC_SEED_OFFSET``). The official code builds it with the
     flat observation as input and drops the pretrained critic's weights."""
-    m = preset.model
+    m, rl = preset.model, preset.rl
     s = preset.seed + OBSERVATION_CRITIC_SEED_OFFSET if seed is None else seed
     g = torch.Generator().manual_seed(s)
-    return Critic(preset.env.obs_dim + m.skill_dim, m.hidden_dim, m.num_layers, 2, m.activation,
-                  generator=g)  # fmt: skip
+    width = rl.sac_critic_hidden_dim or m.hidden_dim  # SPiRL: its own critic sizes
+    layers = rl.sac_critic_layers or m.num_layers
+    return Critic(preset.env.obs_dim + m.skill_dim, width, layers, 2, m.activation, generator=g)

@@ -30,6 +30,22 @@ def pretrained_mismatch(theirs: dict[str, Any], ours: dict[str, Any]) -> list[st
     return problems + diff_presets(theirs.get("model", {}), ours.get("model", {}), "model.")
 
 
+# What makes a pre-training another method's, beyond the architecture: SkiMo's joint one or
+# SPiRL's skills-and-prior-only one (lambda_O = lambda_L = 0, non-joint: presets/spirl.yaml).
+METHOD_PRETRAIN_FIELDS = ("joint_training", "recon_coef", "consistency_coef")
+
+
+def method_mismatch(theirs: dict[str, Any], ours: dict[str, Any]) -> list[str]:
+    """The pre-training fields that make ``theirs`` another method's pre-training than the one
+    ``ours`` expects (used when a downstream run looks for its pre-training by itself)."""
+    a, b = theirs.get("pretrain", {}), ours.get("pretrain", {})
+    return [
+        f"pretrain.{k}: {a.get(k)!r} != {b.get(k)!r}"
+        for k in METHOD_PRETRAIN_FIELDS
+        if a.get(k) != b.get(k)
+    ]
+
+
 def preset_label(preset: dict[str, Any]) -> str:
     """``maze + debug``: the base preset and its overlays."""
     return " + ".join([str(preset.get("name"))] + [str(o) for o in preset.get("overlays") or ()])

@@ -426,6 +426,19 @@ class RLConfig(_Frozen):
         "Learns from one-skill transitions: needs planning_horizon: 1. SkiMo+SAC also sets "
         "prior_reg_critic: true (-alpha KL(pi || prior) in the TD target).",
     )
+    sac_critic_hidden_dim: int | None = Field(
+        default=None,
+        gt=0,
+        description="Width of the observation critic of rl.sac (SkiMo+SAC, SPiRL); null: "
+        "model.hidden_dim (SkiMo+SAC, as the official code builds it). SPiRL's own critic: 256 "
+        "(SkiMo's spirl_agent.py, Maze and Kitchen).",
+    )
+    sac_critic_layers: int | None = Field(
+        default=None,
+        ge=2,
+        description="Layers of the observation critic of rl.sac; null: model.num_layers. SPiRL's: "
+        "2 (Maze), 5 (Kitchen) (SkiMo's spirl_agent.py maze_configs / kitchen_configs).",
+    )
     warmup_update_burst: bool = Field(
         default=True,
         description="At the first update after warm-up, do warmup_steps*minibatches/env_steps_per_update "

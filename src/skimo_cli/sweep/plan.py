@@ -90,6 +90,27 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
     ),
 }
 
+# Methods of Fig. 4 given as preset overlays (presets/<name>.yaml). As a --variant a method is
+# the fields its overlay changes on the sweep's presets (method_sets), so its cells are ordinary
+# --set cells; one that changes pre-training gets its own pre-training like any variant.
+METHOD_VARIANTS: dict[str, str] = {
+    "spirl": "SPiRL (Fig. 4): skills and prior pre-trained without the model, then "
+    "prior-regularised SAC in skill space (presets/spirl.yaml, algorithm.md §10); its own "
+    "pre-training",
+}
+
+
+def method_sets(base: str, overlays: list[str], sets: list[str], method: str) -> list[str]:
+    """The ``--set`` entries that turn ``base + overlays + sets`` into ``method``'s preset."""
+    from skimo_cli.presets import load_preset
+    from skimo_cli.runlog.resume import changes
+
+    ours = load_preset(base, overlays, sets).model_dump(mode="json")
+    theirs = load_preset(base, [*overlays, method], sets).model_dump(mode="json")
+    diff = changes(ours, theirs)
+    return [f"{k}={json.dumps(new)}" for k, (_old, new) in diff.items() if k != "overlays"]
+
+
 # Which fields change what pre-training learns (and so need a pre-training per value):
 # every model.* field (architecture; the train preset must match the checkpoint there), every
 # pretrain.* field except the five that only decide logging and checkpoints, and the env.* fields that pick the
@@ -350,12 +371,21 @@ def build_plan(spec: SweepSpec, *, now: _dt.datetime | None = None) -> Plan:
     else:
         names = [n.strip() for n in (spec.variants or [])]
         for name in names:
-            if name not in VARIANTS:
-                raise UsageError(f"--variant {name}: unknown (choose from: {', '.join(VARIANTS)})")
+            if name not in VARIANTS and name not in METHOD_VARIANTS:
+                known = ", ".join([*VARIANTS, *METHOD_VARIANTS])
+                raise UsageError(f"--variant {name}: unknown (choose from: {known})")
             if names.count(name) > 1:
                 raise UsageError(f"--variant {name}: given twice")
         for name in names:
-            description, vsets = VARIANTS[name]
+            if name in METHOD_VARIANTS:
+                description = METHOD_VARIANTS[name]
+                try:
+                    vsets = method_sets(base, overlays, spec.sets, name)
+                except PresetError as e:
+                    problems.extend(f"--variant {name}: {ln}" for ln in (e.problems or [e.message]))
+                    continue
+            else:
+                description, vsets = VARIANTS[name]
             preset = _validate_group(
                 base, overlays, [*spec.sets, *vsets], f"--variant {name}", problems
             )

@@ -78,8 +78,8 @@ def ablate(
     variant: str | None = typer.Option(
         None,
         "--variant",
-        help="Comma-separated Table 1 variants instead of --param: skimo, no-joint-training, "
-        "no-cem, sac, single-step-dynamics, frozen-model.",
+        help="Comma-separated Table 1 variants or Fig. 4 methods instead of --param: skimo, "
+        "no-joint-training, no-cem, sac, single-step-dynamics, frozen-model, spirl.",
     ),
     seeds: int = typer.Option(1, "--seeds", help="Train seeds 0..K-1 of every value."),
     steps: int | None = typer.Option(
