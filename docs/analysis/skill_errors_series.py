@@ -33,7 +33,8 @@ SHOWN = (
     "env_prior_same_start_rel", "env_prior_mode_same_start_rel", "env_posterior_pos_error",
     "env_prior_pos_error", "env_prior_mode_pos_error", "decoder_pos_error", "env_posterior_moved",
     "env_prior_moved",
-    "posterior_nn_distance", "prior_nn_distance",
+    "posterior_nn_distance", "prior_nn_distance", "prior_error_distance_spearman",
+    "env_prior_near_rel", "env_prior_far_rel",
 )  # fmt: skip
 
 

@@ -242,6 +242,8 @@ def test_eval_prior_on_a_pretraining_run(tmp_path, pretrained):
         assert lat[f"env_{kind}_pos_error"] >= 0 and lat[f"env_{kind}_moved"] >= 0
     assert lat["decoder_pos_error"] >= 0
     assert lat["prior_nn_distance"] > 0 and lat["posterior_nn_distance"] >= 0
+    assert -1 <= lat["prior_error_distance_spearman"] <= 1
+    assert lat["env_prior_near_rel"] >= 0 and lat["env_prior_far_rel"] >= 0
     assert Path(rep["coverage_png"]).is_file()
     cov = rep["coverage"]  # free cells the prior's episodes pass through
     assert 1 <= cov["cells_visited"] <= cov["free_cells"] == 1182 and cov["outside"] == 0

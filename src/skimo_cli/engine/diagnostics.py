@@ -31,7 +31,10 @@ To tell *why* an error grows over a pre-training (issue 26), it adds
   far each kind of skill moves the agent (``*_moved``);
 * ``prior_nn_distance``: the distance of a prior sample to the nearest posterior skill of the
   windows, beside ``posterior_nn_distance``, the posterior skills' own nearest-neighbour
-  distance: whether the prior's samples leave the skills D was trained on.
+  distance: whether the prior's samples leave the skills D was trained on; and whether D's
+  error on a prior sample grows with that distance (``prior_error_distance_spearman``, the
+  rank correlation over windows, and ``env_prior_near_rel`` / ``env_prior_far_rel``, the
+  relative error of the nearer and the farther half).
 """
 
 from __future__ import annotations
@@ -124,7 +127,8 @@ def skill_latent_errors(
     prior0 = model.skill_prior(model.encode(obs[:, 0]))
     z_prior0 = prior0.rsample(generator)  # [B, Z]
     out["posterior_nn_distance"] = float(d_post.min(1).values.mean())
-    out["prior_nn_distance"] = float(torch.cdist(z_prior0, flat_post).min(1).values.mean())
+    prior_nn = torch.cdist(z_prior0, flat_post).min(1).values  # [B]
+    out["prior_nn_distance"] = float(prior_nn.mean())
 
     # 2. and 3. in the environment, from each window's first state
     env_post, env_prior, pos_err, chained = [], [], [], []
@@ -190,6 +194,15 @@ def skill_latent_errors(
             out[f"env_{kind}_pos_error"] = float(np.mean(got["pos"]))
             out[f"env_{kind}_moved"] = float(np.mean(got["moved"]))
         out["decoder_pos_error"] = float(np.mean(recon))
+        # does D's error on a prior sample grow with its distance from the posterior skills?
+        err = np.asarray(kinds["prior"]["err"])
+        dist = prior_nn[: len(err)].numpy()
+        if len(err) >= 4:
+            rank = lambda x: np.argsort(np.argsort(x))  # noqa: E731 - ranks for Spearman's rho
+            out["prior_error_distance_spearman"] = float(np.corrcoef(rank(dist), rank(err))[0, 1])
+            near = dist <= np.median(dist)
+            out["env_prior_near_rel"] = float(err[near].mean()) / max(target_var, 1e-12)
+            out["env_prior_far_rel"] = float(err[~near].mean()) / max(target_var, 1e-12)
     else:
         out["env"] = "skipped: this environment cannot be set to an offline state"
     return out
