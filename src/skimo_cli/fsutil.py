@@ -32,7 +32,9 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO[A
             yield f
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600; give the file normal permissions
+        os.chmod(
+            tmp, 0o666 & ~current_umask()
+        )  # mkstemp creates 0600; give the file normal permissions
         os.replace(tmp, path)
     except BaseException as e:
         with contextlib.suppress(OSError):
@@ -55,7 +57,7 @@ def named_os_error(e: OSError, path: str | os.PathLike[str], *, replace: bool = 
         return OSError(e.errno, e.strerror, str(path))
 
 
-def _umask() -> int:
+def current_umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask

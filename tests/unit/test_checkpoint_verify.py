@@ -58,6 +58,17 @@ def test_intact_checkpoint_loads(tmp_path):
     assert ck["path"] == str(file) and torch.equal(ck["state"]["w"], torch.arange(1000.0) * 2)
 
 
+def test_a_checkpoint_gets_the_permissions_of_an_ordinary_file(tmp_path):
+    import os
+
+    old = os.umask(0o022)
+    try:
+        _run_dir, file = _run(tmp_path)
+    finally:
+        os.umask(old)
+    assert file.stat().st_mode & 0o777 == 0o644  # not mkstemp's 0600
+
+
 def test_flipped_tensor_bytes_are_refused_with_the_path_named(tmp_path):
     run, file = _run(tmp_path)
     _flip(file, "/data/0")

@@ -35,7 +35,7 @@ from typing import Any
 import torch
 
 from skimo_cli.errors import CheckpointError
-from skimo_cli.fsutil import atomic_write_text, named_os_error
+from skimo_cli.fsutil import atomic_write_text, current_umask, named_os_error
 from skimo_cli.presets.compare import diff_presets  # noqa: F401  (re-exported)
 
 FORMAT = "skimo-checkpoint"
@@ -70,6 +70,9 @@ def save_checkpoint(
             torch.save(data, f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(
+            tmp, 0o666 & ~current_umask()
+        )  # mkstemp makes 0600; a checkpoint is an ordinary file
         os.replace(tmp, final)
     except BaseException as e:
         with contextlib.suppress(OSError):
