@@ -47,7 +47,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--windows", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", required=True)
+    ap.add_argument("--plot", default=None, help="also draw the series into this PNG")
+    ap.add_argument("--from-jsonl", nargs="*", default=None, help="plot these files only (no runs)")
     a = ap.parse_args(argv)
+    if a.from_jsonl:
+        rows = [json.loads(line) for f in a.from_jsonl for line in Path(f).read_text().splitlines()]
+        plot(sorted(rows, key=lambda r: r["updates"]), a.plot or a.out)
+        return 0
     run = Path(a.run)
     files = sorted((run / "checkpoints").glob("step_*.pt"))
     if a.steps:
@@ -95,12 +101,66 @@ def main(argv: list[str] | None = None) -> int:
             f.flush()
             rows.append(rep)
             print(json.dumps({k: rep.get(k) for k in ("step", *SHOWN)}), flush=True)
+    if a.plot:
+        plot(rows, a.plot)
     cols = ["step", "updates", *SHOWN, "val/skill/posterior_std", "val/skill/prior_std"]
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))
     for r in rows:
         print("| " + " | ".join(f"{r[c]:.4g}" if isinstance(r.get(c), float) else str(r.get(c, "-")) for c in cols) + " |")  # fmt: skip
     return 0
+
+
+def plot(rows: list[dict], path: str) -> None:
+    """Three panels over updates: the latent's spread and the absolute prior-skill error; the
+    errors relative to the spread; the decoded position errors in cells."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = [r["updates"] for r in rows]
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4), dpi=110)
+    ax[0].plot(x, [r["target_var"] for r in rows], "k-o", ms=3, label="latent spread (target_var)")
+    ax[0].plot(
+        x,
+        [r.get("env_prior", float("nan")) for r in rows],
+        "C3-o",
+        ms=3,
+        label="prior skill, env (absolute)",
+    )
+    ax[0].plot(
+        x,
+        [r["offline_posterior"] for r in rows],
+        "C0-o",
+        ms=3,
+        label="posterior skill, offline (absolute)",
+    )
+    ax[0].set_yscale("log")
+    ax[0].set_title("absolute latent errors grow with the latent")
+    for key, lab, c in (
+        ("offline_posterior_rel", "posterior, offline", "C0"),
+        ("env_posterior_same_start_rel", "posterior, env", "C2"),
+        ("env_prior_same_start_rel", "prior sample, env", "C3"),
+        ("env_prior_mode_same_start_rel", "prior mode, env", "C1"),
+    ):
+        ax[1].plot(x, [r.get(key, float("nan")) for r in rows], "-o", color=c, ms=3, label=lab)
+    ax[1].set_title("errors relative to the latent spread")
+    for key, lab, c in (
+        ("env_posterior_pos_error", "posterior skill", "C2"),
+        ("env_prior_pos_error", "prior sample", "C3"),
+        ("decoder_pos_error", "decoder floor O(E(s))", "k"),
+        ("env_prior_moved", "distance a skill moves", "C7"),
+    ):
+        ax[2].plot(x, [r.get(key, float("nan")) for r in rows], "-o", color=c, ms=3, label=lab)
+    ax[2].set_title("one-skill prediction, decoded (maze cells)")
+    for a in ax:
+        a.set_xlabel("pre-training updates")
+        a.grid(color="lightgray", linestyle="--")
+        a.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
