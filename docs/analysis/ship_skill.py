@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     prior = {}
     for file in a.prior:
         rep = json.loads(Path(file).read_text(encoding="utf-8"))
-        goal = "+".join(rep.get("overrides") or []) or "own task"
+        goal = "+".join(rep.get("overrides") or []) or f"{rep['preset']} task"
         eps = rep["per_episode"]
         entry = {
             "episodes": rep["episodes"],
@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
         "step": made["step"],
         "updates": made["updates"],
         "dataset_sha256": made["dataset_sha256"],
-        "made_by": source.get("argv"),
+        "made_by": ["skimo", *(source.get("argv") or [])[1:]],  # the command, without the venv path
         "source_checkpoint": {k: source.get(k) for k in ("run", "checkpoint", "checkpoint_sha256")},
         "validation": made["validation"],
         "prior_eval": prior,
