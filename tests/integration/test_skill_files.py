@@ -94,6 +94,8 @@ def test_export_holds_weights_preset_data_and_validation(pre, tmp_path):
     assert res.exit_code == 6 and "weights only" in _one_line(res)
     res = runner.invoke(app, ["pretrain", "export", str(run), "--out", out["path"]])
     assert res.exit_code == 2 and "--force" in _one_line(res)
+    res = runner.invoke(app, ["pretrain", "export", str(run), "--out", out["path"], "--force"])
+    assert res.exit_code == 0 and "weights only" in res.stdout and "4 (4 updates)" in res.stdout
     res = runner.invoke(app, ["pretrain", "export", str(run), "--out", str(tmp_path / "x.pt")])
     assert res.exit_code == 2 and ".safetensors" in _one_line(res)
 
@@ -272,6 +274,8 @@ def test_shipped_skills_are_used_when_no_run_fits_and_said_so(pre, tmp_path, mon
     monkeypatch.setattr(jobs, "shipped_dir", lambda: folder)
     listed = json.loads(runner.invoke(app, ["pretrain", "shipped", "--json"]).stdout)
     assert [(e["name"], e["ok"]) for e in listed["skills"]] == [("maze-debug", True)]
+    table = runner.invoke(app, ["pretrain", "shipped"])
+    assert table.exit_code == 0 and "maze-debug" in table.stdout and "ok" in table.stdout
     args = ["train", "--preset", "maze", "--preset", "debug", *TINY[4:], *RL_TINY, "--steps", "100",
             "--runs-dir", str(tmp_path / "fresh")]  # fmt: skip
     res = runner.invoke(app, args)
