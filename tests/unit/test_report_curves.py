@@ -98,6 +98,12 @@ def test_group_labels_name_only_what_differs_between_the_groups():
     # overlays every run shares are not mentioned (the base names the run with no other)
     shared = [_preset(["debug", "maze_near"]), _preset(["debug", "maze_near", "paper_literal"])]
     assert group_labels(shared) == ["maze", "paper_literal"]
+    # how often a run evaluates or checkpoints does not name it (nor split a group)
+    cadence = [
+        _preset(["maze_near"], ["rl.eval_every=25000", "rl.checkpoint_every=25000"]),
+        _preset(["maze_near"]),
+    ]
+    assert group_labels(cadence) == ["maze", "maze"]
     # one differing field keeps its full name, as `skimo ablate --param` labels cells
     one = [_preset([], ["rl.planning_horizon=1"]), _preset([], ["rl.planning_horizon=2"])]
     assert group_labels(one) == ["rl.planning_horizon=1", "rl.planning_horizon=2"]

@@ -184,6 +184,17 @@ def _short_names(keys: list[str]) -> dict[str, str]:
     return out
 
 
+# Fields that decide when a run logs, evaluates or checkpoints, not what it learns: never in a
+# label (two runs that differ only there are the same setting).
+CADENCE_FIELDS = frozenset(
+    {f"rl.{k}" for k in ("eval_every", "eval_episodes", "checkpoint_every", "checkpoint_minutes",
+                         "log_rotate_steps", "plan_log_every", "log_env_steps")}
+    | {f"pretrain.{k}" for k in ("log_every", "val_every", "checkpoint_every",
+                                 "checkpoint_minutes", "log_windows")}
+    | {"eval.episodes", "eval.render_size", "eval.video_fps", "description"}
+)  # fmt: skip
+
+
 def group_labels(presets: list[dict[str, Any]]) -> list[str]:
     """One label per run naming only what differs between the runs (seed aside).
 
@@ -201,6 +212,7 @@ def group_labels(presets: list[dict[str, Any]]) -> list[str]:
         k
         for k in keys
         if k not in ("seed", "overlays", "name")
+        and k not in CADENCE_FIELDS
         and len({json.dumps(f.get(k), sort_keys=True, default=str) for f in flats}) > 1
     ]
     bases = [str(p.get("name", "runs")) for p in presets]
