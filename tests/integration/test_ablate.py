@@ -93,7 +93,8 @@ def test_sweep_runs_every_cell_and_reports(swept):
         assert json.loads((out / cell["runs_dir"] / "cell.json").read_text())["status"] == "done"
     # the report: files exist and hold one series per value, read back from the CSVs
     files = s["report"]["files"]
-    assert set(files) == {"curves_png", "curves_csv", "final_csv", "final_md", "coverage_png"}
+    assert set(files) == {"curves_png", "curves_csv", "final_csv", "final_md", "windows_csv",
+                          "windows_md", "coverage_png"}  # fmt: skip
     for f in files.values():
         assert Path(f).stat().st_size > 0
     with open(files["final_csv"]) as f:

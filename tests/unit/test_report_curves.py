@@ -128,3 +128,20 @@ def test_the_legend_fits_inside_the_figure_with_many_long_labels():
     for ax in fig.axes:  # and it overlaps no panel
         assert ax.get_window_extent(renderer).y0 > box.y1
     _plt().close(fig)
+
+
+def test_window_table_per_seed_means_over_seeds_and_evaluations():
+    from skimo_cli.sweep.report import window_rows
+
+    a = run(
+        [(10_000, 0.0), (20_000, 1.0), (30_000, 1.0)], [(25_000, 0.0), (50_000, 1.0)], True, seed=0
+    )
+    b = run([(24_999, 0.0), (40_000, 0.0), (45_000, 1.0)], [(25_000, 1.0)], True, seed=1)
+    rows = window_rows([GroupData("g", [a, b])])
+    assert [(r["from"], r["to"]) for r in rows] == [(0, 25_000), (25_000, 50_000), (50_000, 75_000)]
+    first, second, third = rows
+    assert first["per_seed"] == "0.50 / 0.00" and first["episodes"] == 3
+    assert math.isclose(first["train_mean"], 0.25) and math.isclose(first["train_std"], 0.25)
+    assert math.isnan(first["eval_mean"])  # no evaluation ended before 25,000
+    assert second["per_seed"] == "1.00 / 0.50" and math.isclose(second["eval_mean"], 0.5)
+    assert third["seeds"] == 0 and third["eval_mean"] == 1.0  # an evaluation only

@@ -15,6 +15,8 @@ Output (``<target>/report/`` unless told otherwise):
 * ``curves.csv`` -- the numbers behind the picture (group, series, step, mean, std, n).
 * ``final.csv`` / ``final.md`` -- per group: seeds, runs finished, env steps reached, mean ± std
   of the final smoothed training score and of the final evaluation score.
+* ``windows.csv`` / ``windows.md`` -- per group and 25k-step window: each seed's mean training
+  score there, mean ± std over seeds, episodes, evaluations (unsmoothed; the studies' tables).
 * ``coverage.png`` (Maze) -- appendix B.1 / Fig. 9: every state of the training episodes in
   the replay buffer of the run's latest checkpoint (one per skill, i.e. every H env steps),
   early episodes light and recent ones dark, over the maze walls; one panel per group (its
@@ -347,6 +349,62 @@ def curves(group: GroupData, series: str) -> list[tuple[float, float, float, int
     return out
 
 
+WINDOW = 25_000  # env steps per window of windows.md (the studies' tables in docs/results.md)
+
+
+def window_rows(groups: list[GroupData], width: int = WINDOW) -> list[dict[str, Any]]:
+    """Per group and window of ``width`` env steps: the training-episode score of each seed
+    in that window (mean over its episodes; episodes counted at their last step), the mean and
+    std over the seeds that have episodes there, the episodes, and the evaluations that ended
+    in the window (mean over seeds' mean). Unsmoothed, unlike the curves."""
+    import numpy as np
+
+    out = []
+    for g in groups:
+        last = max((r.last_step for r in g.runs), default=0)
+        for w in range(0, last // width + 1):
+            lo, hi = w * width, (w + 1) * width
+            per_seed, episodes, evals = [], 0, []
+            for r in g.runs:
+                scores = [v for step, v in r.episodes if lo <= step < hi]
+                if scores:
+                    per_seed.append(float(np.mean(scores)))
+                    episodes += len(scores)
+                ev = [v for step, v in r.evals if lo <= step < hi]
+                if ev:
+                    evals.append(float(np.mean(ev)))
+            if not per_seed and not evals:
+                continue
+            out.append({
+                "group": g.label, "from": lo, "to": hi, "seeds": len(per_seed),
+                "episodes": episodes,
+                "train_mean": float(np.mean(per_seed)) if per_seed else float("nan"),
+                "train_std": float(np.std(per_seed)) if per_seed else float("nan"),
+                "per_seed": " / ".join(f"{x:.2f}" for x in per_seed),
+                "eval_mean": float(np.mean(evals)) if evals else float("nan"),
+            })  # fmt: skip
+    return out
+
+
+def _window_markdown(rows: list[dict[str, Any]], metric: str, title: str) -> str:
+    lines = [
+        f"# {title}: per {WINDOW // 1000}k-step window" if title else "# per window",
+        "",
+        f"Training-episode {metric} per window (mean of each seed's episodes there, then mean ± "
+        "std over seeds; per seed in seed order), episodes in the window, and the mean of the "
+        "periodic evaluations that ended in it. Not smoothed.",
+        "",
+        "| group | window | train | per seed | episodes | eval |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        tr = "-" if math.isnan(r["train_mean"]) else f"{r['train_mean']:.2f} ± {r['train_std']:.2f}"
+        ev = "-" if math.isnan(r["eval_mean"]) else f"{r['eval_mean']:.2f}"
+        lines.append(f"| {r['group']} | {r['from'] // 1000}–{r['to'] // 1000}k | {tr} | "
+                     f"{r['per_seed'] or '-'} | {r['episodes']} | {ev} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
 def final_rows(groups: list[GroupData]) -> list[dict[str, Any]]:
     rows = []
     for g in groups:
@@ -650,11 +708,18 @@ def write_report(
     columns = list(rows[0])
     atomic_write_text(out / "final.csv", _csv_text(rows, columns))
     atomic_write_text(out / "final.md", _markdown(rows, metric, title))
+    windows = window_rows(groups)
+    atomic_write_text(
+        out / "windows.csv", _csv_text(windows, list(windows[0]) if windows else ["group"])
+    )
+    atomic_write_text(out / "windows.md", _window_markdown(windows, metric, title))
     files = {
         "curves_png": str(out / "curves.png"),
         "curves_csv": str(out / "curves.csv"),
         "final_csv": str(out / "final.csv"),
         "final_md": str(out / "final.md"),
+        "windows_csv": str(out / "windows.csv"),
+        "windows_md": str(out / "windows.md"),
     }
     if preset.env.kind == "maze" and coverage_png(out / "coverage.png", groups):
         files["coverage_png"] = str(out / "coverage.png")
