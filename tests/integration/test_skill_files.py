@@ -303,6 +303,7 @@ def test_the_package_ships_sound_skill_files():
     from skimo_cli.presets import load_preset
 
     listed = api.shipped_skills()
+    assert {"maze", "kitchen"} <= {e["name"] for e in listed["skills"]}
     for e in listed["skills"]:
         assert e["ok"], e
         payload = load_skill_file(e["path"])

@@ -84,7 +84,9 @@ def shipped(json_: bool = typer.Option(False, "--json", help="Print the list as 
             if k in val
         )
         prior = "; ".join(
-            f"{goal}: {p.get('successes')}/{p.get('episodes')}" for goal, p in (e.get("prior_eval") or {}).items()
+            f"{goal}: {p.get('score_mean', 0):.2f} subtasks, {p['reached_mean']:.2f} in any order"
+            if "reached_mean" in p else f"{goal}: {p.get('successes')}/{p.get('episodes')}"
+            for goal, p in (e.get("prior_eval") or {}).items()
         )  # fmt: skip
         table.add_row(
             e["name"], str(e.get("preset_label", "")), f"{e.get('updates', '?'):,}"
