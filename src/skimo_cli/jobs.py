@@ -12,7 +12,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from skimo_cli.errors import SkimoError, UsageError
+from skimo_cli.errors import CheckpointError, SkimoError, UsageError
 
 
 def resolve_preset(presets: list[str], sets: list[str]) -> Any:
@@ -401,6 +401,11 @@ def as_schema_dict(data: dict[str, Any], source: str) -> dict[str, Any]:
         return data
 
 
+class NoPretrainingRun(CheckpointError):
+    """No finished pre-training run of the preset at all (a fresh machine): the shipped skills
+    may serve. Runs that exist but do not fit are a plain CheckpointError naming each."""
+
+
 def find_pretrained(preset_name: str, runs_dir: str | None, preset: Any = None) -> Path:
     """The newest *finished* pre-training run of ``preset_name`` under the runs root.
 
@@ -433,7 +438,7 @@ def find_pretrained(preset_name: str, runs_dir: str | None, preset: Any = None) 
             continue
     fix = f"run `skimo pretrain --preset {preset_name}` first, or pass --pretrained RUN_DIR"
     if not candidates:
-        raise CheckpointError(
+        raise NoPretrainingRun(
             f"no finished pre-training run of preset '{preset_name}' under {root.parent}; {fix}"
         )
     if preset is None:
@@ -660,11 +665,9 @@ def train(
     if pretrained:
         pre = absolute_path(Path(pretrained))
     else:
-        from skimo_cli.errors import CheckpointError
-
         try:
             pre = find_pretrained(preset.name, runs_dir, preset)
-        except CheckpointError:
+        except NoPretrainingRun:
             shipped = shipped_skill_for(preset)  # a fresh machine: the skills skimo ships
             if shipped is None:
                 raise

@@ -136,7 +136,8 @@ def test_argument_errors_come_before_torch_loads(tmp_path):
         ["pretrain", "--threads", "0"],
         ["train", "--preset", "nope"],
         ["train", "--preset", "maze", "--device", "tpu"],
-        ["train", "--preset", "maze", "--runs-dir", str(tmp_path / "runs")],
+        # maze + debug: no shipped skills fit it, so no run means "pre-train first"
+        ["train", "--preset", "maze", "--preset", "debug", "--runs-dir", str(tmp_path / "runs")],
         ["train", "--preset", "maze", "--pretrained", str(tmp_path / "gone")],
         ["train", "--resume", str(tmp_path)],
         ["eval", str(tmp_path / "gone")],
