@@ -142,13 +142,18 @@ def pretrain(
         if on_start is not None:
             on_start(run, job)
         summary = job.run_until(preset.pretrain.steps, hooks)
-    summary["run"] = str(run)
-    summary["preset"] = preset.name
-    summary["device"] = str(dev)
+    return _pretrain_result(summary, run, preset, dev, changed if resume is not None else None)
+
+
+def _pretrain_result(
+    summary: dict[str, Any], run: Path, preset: Any, dev: Any, changed: dict[str, Any] | None
+) -> dict[str, Any]:
+    """The loop's summary with where the run, its logs and its plot are (and resume changes)."""
+    summary.update(run=str(run), preset=preset.name, device=str(dev))
     summary["mcap"] = sorted(str(p) for p in (run / "logs").glob("*.mcap"))
     png = run / "plots" / "real_vs_imagined.png"
     summary["plot"] = str(png) if png.exists() else None
-    if resume is not None:
+    if changed is not None:
         summary["resume_changes"] = {k: list(v) for k, v in changed.items()}
     return summary
 
@@ -232,12 +237,8 @@ def _pretrain_from_skill_file(
         if on_start is not None:
             on_start(run, job)
         summary = job.run_until(preset.pretrain.steps, hooks)
-    summary.update(run=str(run), preset=preset.name, device=str(dev), resumed_from=str(file))
-    summary["mcap"] = sorted(str(p) for p in (run / "logs").glob("*.mcap"))
-    png = run / "plots" / "real_vs_imagined.png"
-    summary["plot"] = str(png) if png.exists() else None
-    summary["resume_changes"] = {k: list(v) for k, v in changed.items()}
-    return summary
+    summary["resumed_from"] = str(file)
+    return _pretrain_result(summary, run, preset, dev, changed)
 
 
 def absolute_path(path: Path) -> Path:

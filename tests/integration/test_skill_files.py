@@ -20,6 +20,7 @@ from skimo_cli.engine.skillfile import load_skill_file, read_metadata
 from skimo_cli.runlog.metrics import read_metrics
 
 from .test_pretrain_loop import TINY, _fake_maze_data
+from .test_resume_anywhere import _one_line, _train_lines
 from .test_train_loop import RL_TINY
 
 runner = CliRunner()
@@ -39,20 +40,6 @@ def _export(target, out, *extra):
     )
     assert res.exit_code == 0, res.output
     return json.loads(res.stdout)
-
-
-def _one_line(res):
-    lines = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
-    assert len(lines) == 1, res.stderr
-    return lines[0]
-
-
-def _train_lines(run):
-    return [
-        {k: v for k, v in m.items() if not k.startswith("time/")}
-        for m in read_metrics(run)
-        if m["phase"] == "train"
-    ]
 
 
 @pytest.fixture(scope="module")
