@@ -20,18 +20,10 @@ from skimo_cli.engine.skillfile import load_skill_file, read_metadata
 from skimo_cli.runlog.metrics import read_metrics
 
 from .test_pretrain_loop import TINY, _fake_maze_data
-from .test_resume_anywhere import _one_line, _train_lines
+from .test_resume_anywhere import _one_line, _pretrain, _train_lines
 from .test_train_loop import RL_TINY
 
 runner = CliRunner()
-
-
-def _pretrain(data, runs, steps="4", *extra):
-    args = ["pretrain", *TINY, "--steps", steps, "--data-dir", str(data), "--runs-dir", str(runs),
-            "--json", *extra]  # fmt: skip
-    res = runner.invoke(app, args)
-    assert res.exit_code == 0, res.output
-    return Path(json.loads(res.stdout)["run"])
 
 
 def _export(target, out, *extra):
