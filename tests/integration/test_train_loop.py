@@ -163,7 +163,8 @@ def test_interrupted_train_resumes_its_log_at_the_checkpoint(tmp_path, pretraine
 
 
 def test_bad_inputs(tmp_path, pretrained):
-    res = runner.invoke(app, ["train", "--preset", "maze", "--runs-dir", str(tmp_path / "empty")])
+    # no run and no shipped skills that fit (maze + debug): pre-train first
+    res = runner.invoke(app, ["train", "--preset", "maze", "--preset", "debug", "--runs-dir", str(tmp_path / "empty")])  # fmt: skip
     assert res.exit_code == 6 and "skimo pretrain --preset maze" in res.stderr
     res = runner.invoke(
         app,
