@@ -338,12 +338,11 @@ def pretrain_export(
     ``with_optimizer`` also the optimiser states, random generators and metrics accumulator, so
     ``skimo pretrain --resume FILE`` continues the pre-training elsewhere.
     """
-    import json as _json
-
     from skimo_cli.engine.checkpoint import load_checkpoint
     from skimo_cli.engine.skillfile import SUFFIX, export_skill_file
     from skimo_cli.errors import CheckpointError
     from skimo_cli.fsutil import sha256_file
+    from skimo_cli.runlog.rundir import read_manifest
 
     dest = Path(out).expanduser()
     if dest.suffix != SUFFIX:
@@ -368,12 +367,10 @@ def pretrain_export(
     else:
         run = file.parent.parent if file.parent.name == "checkpoints" else file.parent
         validation = _last_validation(run, int(ckpt["step"]))
-        manifest: dict[str, Any] = {}
-        if (run / "manifest.json").is_file():
-            try:
-                manifest = _json.loads((run / "manifest.json").read_text(encoding="utf-8"))
-            except (OSError, ValueError):
-                manifest = {}
+        try:  # a checkpoint copied out of its run has no manifest: the source says less
+            manifest = read_manifest(run)
+        except (OSError, ValueError):
+            manifest = {}
         source = {
             "run": run.name,
             "checkpoint": file.name,
