@@ -484,7 +484,7 @@ def evaluate(
         }
         learner = RLLearner.from_pretrained(shell, preset, dev)
         learner.load_state_dict(ckpt["state"])
-    agent = SkiMoAgent(learner.model, learner.policy, preset, dev)
+    agent = SkiMoAgent(learner.model, learner.policy, preset, dev, frozen_prior=learner.frozen)
     n = episodes or preset.eval.episodes
     s = preset.seed + 20_000 if seed is None else seed
     if ckpt.get("skill_file"):  # no run directory: <runs>/<preset>/<file stem>-skills/eval/

@@ -94,6 +94,11 @@ def pretrain(
         if steps is not None:
             extra_sets.append(f"pretrain.steps={steps}")
         preset = resolve_preset(presets, extra_sets)
+        if preset.model.low_level == "primitive":
+            raise UsageError(
+                f"preset '{preset.name}' is a flat method (model.low_level: primitive): it has no "
+                "skills to pre-train; run `skimo train` with it directly"
+            )
         ds_path = absolute_path(resolve_dataset_path(preset.env.dataset, data_dir))
     else:
         run = Path(resume).expanduser()
@@ -515,20 +520,28 @@ def _train_one(
 
     preset = preset_from_dict({**preset_dict, "seed": seed})
     dev = resolve_device(device)
-    payload = load_pretrained(absolute_path(Path(pretrained_path)), preset)
-    source = Path(payload["path"])
-    record = {"path": str(source), "sha256": sha256_file(source),
-              "copy": f"{PRETRAINED_COPY}/{source.name}"}  # fmt: skip
-    if is_shipped(source):  # the skills skimo ships (no pre-training run on this machine)
-        record["shipped"] = source.stem
+    source: Path | None = None
+    if pretrained_path == SCRATCH:  # a flat method: fresh networks, nothing to record or copy
+        from skimo_cli.engine.rl_learner import scratch_payload
+
+        payload = scratch_payload(preset)
+        record: dict[str, Any] = {"scratch": True}
+    else:
+        payload = load_pretrained(absolute_path(Path(pretrained_path)), preset)
+        source = Path(payload["path"])
+        record = {"path": str(source), "sha256": sha256_file(source),
+                  "copy": f"{PRETRAINED_COPY}/{source.name}"}  # fmt: skip
+        if is_shipped(source):  # the skills skimo ships (no pre-training run on this machine)
+            record["shipped"] = source.stem
     run = create_run_dir(
         runs_root(runs_dir), preset, f"train-seed{seed}", seed=seed, device=str(dev), argv=argv,
-        extra={"pretrained": str(source), "pretrained_checkpoint": record},
+        extra={"pretrained": None if source is None else str(source), "pretrained_checkpoint": record},
     )  # fmt: skip
     with contextlib.ExitStack() as stack:
         try:
             stack.enter_context(dir_lock(run, "skimo train"))
-            _copy_file(source, run / record["copy"])
+            if source is not None:
+                _copy_file(source, run / record["copy"])
             job = TrainRun(preset, payload, run, device=dev, seed=seed)
         except BaseException:
             shutil.rmtree(run, ignore_errors=True)
@@ -541,6 +554,7 @@ def _train_one(
 
 
 PRETRAINED_COPY = "pretrained"  # <train run>/pretrained/<checkpoint name>: the run's own copy
+SCRATCH = "<scratch>"  # the pre-training "path" of a flat method's runs: nothing pre-trained
 
 
 def _copy_file(source: Path, target: Path) -> None:
@@ -577,6 +591,14 @@ def _pretrained_for_resume(
     from skimo_cli.fsutil import sha256_file
 
     rec = manifest.get("pretrained_checkpoint") or {}
+    if rec.get("scratch"):  # a flat method's run: its learner state is in its own checkpoint
+        from skimo_cli.engine.rl_learner import scratch_payload
+
+        if given is not None:
+            raise UsageError(
+                f"--pretrained: {run} is a flat method's run (nothing pre-trained); drop it"
+            )
+        return scratch_payload(preset)
     want = rec.get("sha256")
     if given is not None:
         candidates = [Path(given).expanduser()]
@@ -663,6 +685,16 @@ def train(
         extra.append(f"rl.total_steps={steps}")
     preset = resolve_preset(presets, extra)
     require_env(preset, "skimo train")  # an optional simulator (CALVIN): fail at once
+    if preset.model.low_level == "primitive":  # a flat method: nothing pre-trained to start from
+        if pretrained:
+            raise UsageError(
+                f"--pretrained: preset '{preset.name}' is a flat method (model.low_level: "
+                "primitive) and learns from scratch; drop --pretrained"
+            )
+        resolve_device(device)
+        return _train_seeds(
+            preset, SCRATCH, seeds, seed, jobs, device, runs_dir, argv, hooks, on_start
+        )
     if pretrained:
         pre = absolute_path(Path(pretrained))
     else:
@@ -684,6 +716,24 @@ def train(
     payload = load_pretrained(pre, preset)  # validate once, before any run starts
     if on_pretrained is not None:
         on_pretrained(Path(payload["path"]))
+    return _train_seeds(
+        preset, str(payload["path"]), seeds, seed, jobs, device, runs_dir, argv, hooks, on_start
+    )
+
+
+def _train_seeds(
+    preset: Any,
+    pretrained_path: str,
+    seeds: int | None,
+    seed: int | None,
+    jobs: int,
+    device: str,
+    runs_dir: str | None,
+    argv: list[str] | None,
+    hooks: Any,
+    on_start: Callable[[Path, Any], None] | None,
+) -> dict[str, Any]:
+    """One run per seed from ``pretrained_path`` (:data:`SCRATCH`: nothing pre-trained)."""
     seed_list = list(range(seeds)) if seeds is not None else [preset.seed if seed is None else seed]
     preset_dict = preset.model_dump(mode="json")
     results: list[dict[str, Any]] = []
@@ -691,7 +741,7 @@ def train(
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        args = [(preset_dict, payload["path"], s, device, runs_dir, argv) for s in seed_list]
+        args = [(preset_dict, pretrained_path, s, device, runs_dir, argv) for s in seed_list]
         with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
             results = list(pool.map(_train_worker, args))
     else:
@@ -699,7 +749,7 @@ def train(
             results.append(
                 _train_one(
                     preset_dict,
-                    payload["path"],
+                    pretrained_path,
                     s,
                     device=device,
                     runs_dir=runs_dir,
@@ -708,13 +758,12 @@ def train(
                     on_start=on_start,
                 )
             )
-    out = {
+    return {
         "runs": results,
         "preset": preset.name,
-        "pretrained": payload["path"],
+        "pretrained": None if pretrained_path == SCRATCH else pretrained_path,
         **_over_seeds(results),
     }
-    return out
 
 
 def _train_resume(
@@ -771,7 +820,7 @@ def _train_resume(
         summary = job.run_until(preset.rl.total_steps, hooks)
     summary.update(run=str(run), seed=preset.seed, preset=preset.name)
     summary["resume_changes"] = {k: list(v) for k, v in changed.items()}
-    return {"runs": [summary], "preset": preset.name, "pretrained": payload["path"]}
+    return {"runs": [summary], "preset": preset.name, "pretrained": payload["path"] or None}
 
 
 def _over_seeds(results: list[dict[str, Any]]) -> dict[str, Any]:

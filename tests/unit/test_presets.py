@@ -226,7 +226,8 @@ def test_validate_file(tmp_path: Path):
 
 def test_shipped_files_all_validate():
     listing = available_presets()
-    assert {e["name"] for e in listing["presets"]} == set(COLUMN)
+    # the paper's four environments, plus the flat methods' learning check (issue 27)
+    assert {e["name"] for e in listing["presets"]} == set(COLUMN) | {"pendulum"}
     assert {"debug", "official"} <= {e["name"] for e in listing["overlays"]}
     for kind in ("presets", "overlays"):
         for e in listing[kind]:

@@ -12,12 +12,14 @@ the frozen low-level policy:
   a sample of the task policy in training, its mode in evaluation. SkiMo + SAC's critic reads
   observations, not latents, so no planner is built for it (``planner_model`` is None).
 
-The low-level action is always the mode tanh(mu) of pi^L(a | E^L(s), z) (§1.2).
+The low-level action is always the mode tanh(mu) of pi^L(a | E^L(s), z) (§1.2). For the flat
+methods (``model.low_level: primitive``, TD-MPC) z is the action itself (H = 1), and with
+``rl.warmup_policy: uniform`` the warm-up actions are uniform in [-1, 1] (the official TD-MPC).
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -25,13 +27,26 @@ import torch
 from skimo_cli.engine.planner import PlannerModel, cem_plan, planning_schedule
 from skimo_cli.engine.world_model import SkiMoModel
 
+if TYPE_CHECKING:
+    from skimo_cli.engine.rl_losses import FrozenPrior
+
 
 class SkiMoAgent:
     def __init__(
-        self, model: SkiMoModel, policy: torch.nn.Module, preset: Any, device: torch.device
+        self,
+        model: SkiMoModel,
+        policy: torch.nn.Module,
+        preset: Any,
+        device: torch.device,
+        *,
+        frozen_prior: FrozenPrior | None = None,
     ) -> None:
         self.model, self.policy, self.preset, self.device = model, policy, preset, device
+        self.frozen_prior = frozen_prior  # p_frozen (rl.warmup_policy: prior)
+        if preset.rl.warmup_policy == "prior" and frozen_prior is None:
+            raise ValueError("rl.warmup_policy 'prior' needs the frozen prior (frozen_prior=)")
         self.rl, self.cem = preset.rl, preset.cem
+        self.primitive = preset.model.low_level == "primitive"
         self.planner_model: PlannerModel | None = (
             None if model.critic_on_observation else PlannerModel.from_model(model, policy)
         )
@@ -51,8 +66,17 @@ class SkiMoAgent:
         generator: torch.Generator,
     ) -> tuple[torch.Tensor, torch.Tensor | None, dict[str, Any]]:
         """Skill z [Z] for state ``obs`` [obs_dim], the plan mean for the next call, plan stats."""
-        h = self.model.encode(self._obs(obs)[None])  # [1, d_h]
         warming_up = explore and env_step < self.rl.warmup_steps
+        if warming_up and self.rl.warmup_policy == "uniform":  # the official TD-MPC rollout
+            z_dim = self.model.skill_dim
+            u = torch.rand(z_dim, generator=generator, device=generator.device)
+            return (2.0 * u - 1.0).to(self.device), None, {}
+        if warming_up and self.rl.warmup_policy == "prior":  # SPiRL+TD-MPC: the frozen prior
+            assert self.frozen_prior is not None
+            s = self.model.preprocess(self._obs(obs)[None])
+            dist = self.frozen_prior(self.frozen_prior.encode(s))
+            return dist.rsample(generator)[0], None, {}
+        h = self.model.encode(self._obs(obs)[None])  # [1, d_h]
         if warming_up or not self.rl.use_cem or self.planner_model is None:
             dist = self.policy(h)
             z = dist.rsample(generator)[0] if explore else dist.mode[0]
@@ -72,7 +96,10 @@ class SkiMoAgent:
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, z: torch.Tensor) -> np.ndarray:
-        """Primitive action a = tanh(mu_piL(E^L(s), z)) as float32 [action_dim]."""
+        """Primitive action a = tanh(mu_piL(E^L(s), z)) as float32 [action_dim]; for a flat
+        method (``model.low_level: primitive``) z itself, clipped to [-1, 1]."""
+        if self.primitive:
+            return z.clamp(-1.0, 1.0).cpu().numpy().astype(np.float32)
         e = self.model.encode_ll(self._obs(obs)[None])
         return self.model.ll_act(e, z[None])[0].cpu().numpy()
 

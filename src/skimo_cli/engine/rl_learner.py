@@ -44,6 +44,7 @@ from the pre-training as for SkiMo.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from typing import Any
 
@@ -163,6 +164,24 @@ def _load_model_state(
     model.load_state_dict(state, strict=not skip_prefixes)
 
 
+# Generator offset of the freshly initialised networks of rl.world_model_init / rl.policy_init
+# "scratch" (build_model(preset, seed=preset.seed + this)): the run's seed picks them.
+SCRATCH_SEED_OFFSET = 104_729
+
+
+def scratch_payload(preset: Preset) -> dict[str, Any]:
+    """A stand-in for a pre-training checkpoint when there is none to load (the flat methods,
+    ``model.low_level: primitive``): the preset's own freshly built networks. Everything RL
+    trains is re-initialised from it anyway (rl.world_model_init / policy_init: scratch)."""
+    return {
+        "kind": "pretrain",
+        "path": "",
+        "scratch": True,
+        "preset": preset.model_dump(mode="json"),
+        "state": {"model": build_model(preset).state_dict()},
+    }
+
+
 # SkiMo + SAC replaces Q and Q^- (different input): their pretrained weights are not loaded.
 SAC_SKIPPED_PREFIXES = ("world.critic.", "target.critic.")
 
@@ -181,6 +200,8 @@ class RLLearner:
         frozen_prior: FrozenPrior | tuple[StateEncoder, SkillPrior],
         preset: Preset,
         device: torch.device | str = "cpu",
+        *,
+        policy: SkillPrior | None = None,
     ) -> None:
         self.device = torch.device(device)
         if self.device.type == "cpu":
@@ -195,7 +216,11 @@ class RLLearner:
         self.model = model.to(self.device)
         self.frozen = frozen_prior.to(self.device)
         self.frozen.requires_grad_(False)
-        self.policy: SkillPrior = copy.deepcopy(model.prior).requires_grad_(True)  # pi <- p
+        # pi <- p (§3.1), or the given fresh policy (rl.policy_init: scratch)
+        self.policy: SkillPrior = copy.deepcopy(model.prior if policy is None else policy)
+        self.policy.to(self.device).requires_grad_(True)
+        if cfg.policy_std is not None:  # TD-MPC's actor: TanhNormal(mean, fixed std)
+            self.policy.head = dataclasses.replace(self.policy.head, fixed_std=cfg.policy_std)
 
         # Frozen in RL (§3.1): E^L (unless it is E_psi), pi^L, q, p_theta, O; the target.
         for module in (model.ll_policy, model.skill_encoder, model.prior, model.decoder):
@@ -243,7 +268,7 @@ class RLLearner:
             name: _adam(ps, lrs[name], pcfg.adam_eps, self.device)
             for name, ps in self.param_sets.items()
         }
-        self.grad_clip = pcfg.grad_clip
+        self.grad_clip = pcfg.grad_clip if cfg.grad_clip is None else cfg.grad_clip
         self.nets = RLNets(self.model, self.policy, self.frozen)
         self.num_updates = 0
 
@@ -270,8 +295,24 @@ class RLLearner:
         _load_model_state(
             model, state.get("model") if isinstance(state, dict) else None, source, skip
         )
+        # p_frozen: the *pre-trained* E_psi and p_theta, copied before any re-initialisation
         frozen = FrozenPrior(copy.deepcopy(model.world.encoder), copy.deepcopy(model.prior))
-        return cls(model, frozen, preset, device)
+        cfg = preset.rl
+        fresh = None
+        if cfg.world_model_init == "scratch" or cfg.policy_init == "scratch":
+            fresh = build_model(preset, seed=preset.seed + SCRATCH_SEED_OFFSET)
+        if cfg.world_model_init == "scratch":  # SPiRL+TD-MPC, TD-MPC (§10): E, D, R, Q anew
+            assert fresh is not None
+            model.world.load_state_dict(fresh.world.state_dict())
+            model.target.load_state_dict(fresh.world.state_dict())  # psi^- <- psi
+        policy = fresh.prior if (fresh is not None and cfg.policy_init == "scratch") else None
+        return cls(model, frozen, preset, device, policy=policy)
+
+    @classmethod
+    def from_scratch(cls, preset: Preset, device: torch.device | str = "cpu") -> RLLearner:
+        """A learner with nothing pre-trained (the flat methods, ``model.low_level:
+        primitive``): :func:`scratch_payload` through :meth:`from_pretrained`."""
+        return cls.from_pretrained(scratch_payload(preset), preset, device)
 
     # -- alpha ---------------------------------------------------------------------------------
     @property

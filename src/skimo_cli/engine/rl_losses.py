@@ -37,6 +37,10 @@ step when the learner passes its latents):
   a_t ~ pi(.|h^_t) (rsample), h^_{t+1} = D(h^_t, a_t).
 * ``actor_objective = "h0"`` (official code's quirk): h^_t = h_0 for every t, a_t ~ pi(.|h_0)
   drawn independently for each t; no imagined rollout.
+* ``actor_objective = "latent_rollout"`` (TD-MPC, rolf ``tdmpc_agent.py``; the flat TD-MPC and
+  SPiRL+TD-MPC): h^_t = sg(z^_t), the model's latent rollout under the *stored* actions
+  (z^_0 = h_0, z^_{t+1} = D(z^_t, z_t)) for t = 0..N (N+1 terms), a_t ~ pi(.|h^_t); no
+  gradient through D. The KL term (with ``use_prior``) stays on the encoded states h_0..h_{N-1}.
 
 *Decision: the policy gradient flows through D.* In the imagined rollout h^_{t+1} is a function
 of a_0..a_t, so the gradient of Q(h^_t, a_t) reaches pi both through a_t and through the
@@ -225,6 +229,8 @@ def _td_target(
     if cfg.prior_reg_critic:
         alpha_c = alpha.detach() if isinstance(alpha, Tensor) else alpha
         bootstrap = bootstrap - alpha_c * _kl_to_prior(nets, pi_next, h_prior[:, 1:], generator)
+    if not cfg.td_done_mask:  # the official TD-MPC / SPiRL+TD-MPC agents (algorithm.md §10)
+        return batch["rewards"] + cfg.gamma * bootstrap
     return batch["rewards"] + cfg.gamma * (1.0 - batch["dones"]) * bootstrap
 
 
@@ -414,13 +420,26 @@ def actor_loss(
                     for _ in range(calls):  # one skill step (WorldModel.next)
                         h_hat = dynamics(h_hat, a)
         states, actions = torch.stack(state_list), torch.stack(action_list)  # [N, B, .]
+    elif cfg.actor_objective == "latent_rollout":
+        with torch.no_grad():  # sg(z^_0..z^_N) under the stored actions (TD-MPC's actor states)
+            z_hat, roll = latents.h[:, 0].detach(), [latents.h[:, 0].detach()]
+            for t in range(n):
+                z_hat = model.world.next(z_hat, batch["skills"][:, t])
+                roll.append(z_hat)
+            states = torch.stack(roll)  # [N+1, B, d_h]
+        noise = standard_normal((n + 1, b, z_dim), generator, h)
+        actions = nets.policy(states).transform(noise)  # [N+1, B, Z]
     else:
         raise ValueError(f"unknown actor_objective {cfg.actor_objective!r}")
     with _params_frozen(critic):
         q = critic(torch.cat([states, actions], dim=-1))
-    q_t = q.amin(0).mean(-1)  # [N]: mean_B min_i Q_i(h^_t, a_t)
-    kl_t = _kl_to_prior(nets, pi, latents.h_prior[:, :n], generator).mean(0)  # [N]
-    return _actor_objective(q_t, kl_t, rho_t, alpha_c, pi)
+    q_t = q.amin(0).mean(-1)  # [N] ([N+1] for latent_rollout): mean_B min_i Q_i(h^_t, a_t)
+    if cfg.use_prior:
+        kl_t = _kl_to_prior(nets, pi, latents.h_prior[:, :n], generator).mean(0)  # [N]
+    else:  # no prior (TD-MPC): the Q term only, no KL drawn
+        kl_t = q_t.new_zeros(n)
+    rho_q = _rho_weights(cfg.rho, q_t.shape[0], h) if q_t.shape[0] != n else None
+    return _actor_objective(q_t, kl_t, rho_t, alpha_c, pi, rho_q)
 
 
 def _sac_actor_loss(
@@ -460,13 +479,19 @@ def _sac_actor_loss(
 
 
 def _actor_objective(
-    q_t: Tensor, kl_t: Tensor, rho_t: Tensor, alpha: float | Tensor, pi: TanhNormal
+    q_t: Tensor,
+    kl_t: Tensor,
+    rho_t: Tensor,
+    alpha: float | Tensor,
+    pi: TanhNormal,
+    rho_q: Tensor | None = None,
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """Eq. 7 from the per-step means q_t = mean_B min_i Q_i and kl_t = mean_B KL_t ([N] each):
     L_Q = clip(-sum_t rho^t q_t), L_KL = clip(alpha sum_t rho^t kl_t), both at +-1e5, the loss
     L_Q + L_KL with its gradient x 1/N; returns (loss, detached metrics)."""
-    n = q_t.shape[0]
-    q_loss = (-(rho_t * q_t).sum()).clamp(-LOSS_CLAMP, LOSS_CLAMP)
+    n = kl_t.shape[0]
+    rho_q = rho_t if rho_q is None else rho_q
+    q_loss = (-(rho_q * q_t).sum()).clamp(-LOSS_CLAMP, LOSS_CLAMP)
     kl_loss = (alpha * (rho_t * kl_t).sum()).clamp(-LOSS_CLAMP, LOSS_CLAMP)
     loss = scale_grad(q_loss, 1.0 / n) + scale_grad(kl_loss, 1.0 / n)
     metrics = {

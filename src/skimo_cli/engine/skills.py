@@ -24,15 +24,23 @@ from skimo_cli.engine.nets import MLP, Linear
 
 @dataclass(frozen=True)
 class HeadSpec:
-    """Gaussian-head constants (ModelConfig.mean_bound, log_std_min, log_std_max)."""
+    """Gaussian-head constants (ModelConfig.mean_bound, log_std_min, log_std_max).
+
+    ``fixed_std``: a number makes the head TanhNormal(loc, fixed_std), the std half of ``raw``
+    unused (``rl.policy_std``: TD-MPC's actor, whose std is a constant, not an output).
+    """
 
     mean_bound: float = 5.0
     log_std_min: float = -10.0
     log_std_max: float = 2.0
+    fixed_std: float | None = None
 
     def __call__(self, raw: Tensor) -> TanhNormal:
         """raw [..., 2D] -> TanhNormal over D."""
-        return gaussian_head(raw, self.mean_bound, self.log_std_min, self.log_std_max)
+        dist = gaussian_head(raw, self.mean_bound, self.log_std_min, self.log_std_max)
+        if self.fixed_std is not None:
+            return TanhNormal(dist.loc, torch.full_like(dist.loc, self.fixed_std))
+        return dist
 
 
 class SkillEncoderMLP(nn.Module):

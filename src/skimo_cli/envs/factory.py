@@ -18,7 +18,7 @@ class EnvSpec:
     obs_dim: int
     action_dim: int
     episode_length: int
-    score_name: str  # "success" (Maze) or "subtasks" (Kitchen, CALVIN)
+    score_name: str  # "success" (Maze), "subtasks" (Kitchen, CALVIN), "return" (control)
     score_scale: float  # episode return x score_scale = score (Maze: 1/100)
     control_dt: float  # seconds per env step: the MCAP log clock, so Foxglove plays in real time
 
@@ -28,8 +28,16 @@ class EnvSpec:
 
 
 # Control period of each environment kind: Maze timestep 0.01 s with frame_skip 1 (algorithm.md
-# §9.5); FrankaKitchen 0.002 s x frame_skip 40 = 0.08 s; CALVIN 30 Hz control (docs/calvin.md).
-CONTROL_DT = {"maze": 0.01, "kitchen": 0.08, "misaligned_kitchen": 0.08, "calvin": 1.0 / 30.0}
+# §9.5); FrankaKitchen 0.002 s x frame_skip 40 = 0.08 s; CALVIN 30 Hz control (docs/calvin.md);
+# Gymnasium's Pendulum-v1 dt 0.05 s.
+CONTROL_DT = {
+    "maze": 0.01,
+    "kitchen": 0.08,
+    "misaligned_kitchen": 0.08,
+    "calvin": 1.0 / 30.0,
+    "control": 0.05,
+}
+SCORE_NAMES = {"maze": "success", "control": "return"}  # the others: "subtasks"
 
 
 def env_spec(preset: Any) -> EnvSpec:
@@ -40,7 +48,7 @@ def env_spec(preset: Any) -> EnvSpec:
         obs_dim=env.obs_dim,
         action_dim=env.action_dim,
         episode_length=env.episode_length,
-        score_name="success" if maze else "subtasks",
+        score_name=SCORE_NAMES.get(env.kind, "subtasks"),
         score_scale=0.01 if maze else 1.0,
         control_dt=CONTROL_DT[env.kind],
     )
@@ -84,6 +92,8 @@ def make_env(preset: Any, *, render_mode: str | None = None, render_size: int | 
         env = gym.make(env_cfg.gym_id, max_episode_steps=env_cfg.episode_length, **kwargs)
     except TypeError as e:
         raise EnvironmentSetupError(f"cannot build {env_cfg.gym_id}: {e}") from None
+    if env_cfg.kind == "control":  # the flat methods act in [-1, 1] (tanh policies, CEM clamp)
+        env = _unit_actions(env)
     if hasattr(env.unwrapped, "max_episode_steps"):
         env.unwrapped.max_episode_steps = env_cfg.episode_length  # its own limit follows the preset
     space = env.observation_space.shape
@@ -92,3 +102,18 @@ def make_env(preset: Any, *, render_mode: str | None = None, render_size: int | 
             f"{env_cfg.gym_id} observes {space}, but preset '{preset.name}' says obs_dim {env_cfg.obs_dim}"
         )
     return env
+
+
+def _unit_actions(env: Any) -> Any:
+    """``env`` with its Box action space rescaled to [-1, 1] (Pendulum-v1's torque is [-2, 2])."""
+    import numpy as np
+    from gymnasium.spaces import Box
+    from gymnasium.wrappers import RescaleAction
+
+    space = env.action_space
+    if not isinstance(space, Box):
+        raise EnvironmentSetupError(f"{env.spec.id if env.spec else env}: needs a Box action space")
+    if np.all(space.low == -1.0) and np.all(space.high == 1.0):
+        return env
+    shape = space.shape
+    return RescaleAction(env, np.full(shape, -1.0, np.float32), np.full(shape, 1.0, np.float32))

@@ -20,7 +20,9 @@ from typing import Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
-EnvKind = Literal["maze", "kitchen", "misaligned_kitchen", "calvin"]
+# "control": a small dense-reward Gymnasium control task (Pendulum-v1) for the flat methods' learning
+# checks (issue 27); it has no offline data and no skills.
+EnvKind = Literal["maze", "kitchen", "misaligned_kitchen", "calvin", "control"]
 
 
 def _numeric(annotation: Any) -> bool:
@@ -51,7 +53,10 @@ class _Frozen(BaseModel):
 class EnvConfig(_Frozen):
     """The environment of appendix C.3."""
 
-    kind: EnvKind = Field(description="Which of the paper's four environments (appendix C.3).")
+    kind: EnvKind = Field(
+        description="Which of the paper's four environments (appendix C.3), or 'control': a small "
+        "dense-reward Gymnasium task (Pendulum-v1) on which the flat methods (TD-MPC) are checked."
+    )
     gym_id: str = Field(description="Gymnasium id registered by `import skimo_cli.envs`.")
     dataset: str = Field(
         description="Name of the task-agnostic offline dataset under the data root "
@@ -158,6 +163,15 @@ class ModelConfig(_Frozen):
     skill_dim: int = Field(default=10, gt=0, description="Table 2 'Skill dimension' of z.")
     skill_horizon: int = Field(
         default=10, ge=1, le=100, description="Table 2 'Skill horizon (H)': env steps per skill."
+    )
+    low_level: Literal["skills", "primitive"] = Field(
+        default="skills",
+        description="What the high-level action z is. 'skills' (SkiMo, SPiRL, the hybrids): a "
+        "latent skill decoded for H env steps by the pre-trained low-level policy. 'primitive' "
+        "(the flat methods of Fig. 4, TD-MPC; algorithm.md §10: 'no skills, no prior, no offline "
+        "data; primitive actions (equivalent to H = 1, no pre-training)'): z is the env action "
+        "itself, in [-1, 1] (needs skill_horizon 1 and skill_dim = env.action_dim); there is "
+        "nothing to pre-train and downstream RL starts from freshly initialised networks.",
     )
     dynamics: Literal["skill", "single_step"] = Field(
         default="skill",
@@ -399,15 +413,63 @@ class RLConfig(_Frozen):
         "clipped at the episode end a terminal success then sits at position N-1 and is "
         "weighted rho^(N-1) only.",
     )
-    actor_objective: Literal["imagined", "h0"] = Field(
+    actor_objective: Literal["imagined", "h0", "latent_rollout"] = Field(
         default="imagined",
         description="Eq. 7 actor objective. 'imagined': Q on imagined latent rollouts "
         "h_{t+1} = D(h_t, pi(h_t)) (paper). 'h0': the official code's quirk, N one-step terms at the "
-        "first encoded state (algorithm.md §3.3, §8 #14).",
+        "first encoded state (algorithm.md §3.3, §8 #14). 'latent_rollout': TD-MPC's actor "
+        "(rolf tdmpc_agent.py; the flat TD-MPC and SPiRL+TD-MPC): Q on the detached latents of "
+        "the model's rollout under the stored actions, N+1 terms, no gradient through D.",
     )
     prior_reg_critic: bool = Field(
         default=False,
         description="Subtract alpha*KL(pi||prior) from the TD bootstrap. Off in SkiMo; on for SkiMo+SAC (algorithm.md §3.2).",
+    )
+    grad_clip: float | None = Field(
+        default=None,
+        gt=0,
+        description="Grad-norm clip of the RL optimisers; null: pretrain.grad_clip (SkiMo's code "
+        "uses one value for both). TD-MPC and SPiRL+TD-MPC: 10 (their configs' grad_clip).",
+    )
+    world_model_init: Literal["pretrained", "scratch"] = Field(
+        default="pretrained",
+        description="Where downstream RL's E_psi, D, R, Q (and their target) start. 'pretrained' "
+        "(SkiMo, algorithm.md §3.1). 'scratch': freshly initialised, learned online only (the "
+        "hybrid SPiRL+TD-MPC, algorithm.md §10: 'a TD-MPC model trained from scratch during RL "
+        "in the skill space'; and the flat TD-MPC).",
+    )
+    policy_init: Literal["prior", "scratch"] = Field(
+        default="prior",
+        description="Where pi_phi starts: 'prior' = a copy of the pre-trained skill prior "
+        "(SkiMo, SPiRL, algorithm.md §3.1); 'scratch' = freshly initialised (SPiRL+TD-MPC: 'the "
+        "policy is not initialised from the prior', algorithm.md §10; TD-MPC).",
+    )
+    use_prior: bool = Field(
+        default=True,
+        description="Regularise pi_phi towards the frozen skill prior (the alpha KL term of Eq. 7). "
+        "False for methods without a prior (TD-MPC): the actor loss is the Q term only and no "
+        "KL is computed (needs prior_reg_critic false and no alpha tuning).",
+    )
+    policy_std: float | None = Field(
+        default=None,
+        gt=0,
+        description="Null: pi_phi's own learned std (SkiMo's Gaussian head). A number: pi_phi = "
+        "TanhNormal(mean, this fixed std), TD-MPC's actor as the official code builds it "
+        "(rolf ActionDecoder called with min_std 0.05; also SPiRL+TD-MPC's).",
+    )
+    td_done_mask: bool = Field(
+        default=True,
+        description="Mask the TD bootstrap with (1 - done) (SkiMo, algorithm.md §3.2). The official "
+        "TD-MPC and SPiRL+TD-MPC agents bootstrap through every transition (no done mask, "
+        "algorithm.md §10): false for those methods.",
+    )
+    warmup_policy: Literal["policy", "prior", "uniform"] = Field(
+        default="policy",
+        description="Actions during warm-up: 'policy' = samples of pi_phi (= the prior at the "
+        "start: SkiMo's warm-up skills are prior samples, algorithm.md §5); 'prior' = samples of "
+        "the frozen pre-trained prior p(z | s) (SPiRL+TD-MPC, whose pi_phi starts from scratch: "
+        "the official prior_act); 'uniform' = uniform random in [-1, 1] (the official TD-MPC "
+        "rollout samples the action space in warm-up).",
     )
     freeze_model: bool = Field(
         default=False, description="Freeze E and D during downstream RL (appendix A.3 ablation)."
@@ -640,6 +702,40 @@ class Preset(_Frozen):
             )
         if self.env.kind == "maze" and not (self.env.obs_dim == 4 and self.env.action_dim == 2):
             raise ValueError("env: Maze observations are 4-D and actions 2-D")
+        m, rl = self.model, self.rl
+        if m.low_level == "primitive":
+            problems = []
+            if m.skill_horizon != 1:
+                problems.append(f"model.skill_horizon must be 1 (got {m.skill_horizon})")
+            if m.skill_dim != self.env.action_dim:
+                problems.append(
+                    f"model.skill_dim must equal env.action_dim {self.env.action_dim} (got {m.skill_dim})"
+                )
+            if rl.world_model_init != "scratch" or rl.policy_init != "scratch":
+                problems.append("rl.world_model_init and rl.policy_init must be 'scratch'")
+            if rl.use_prior:
+                problems.append("rl.use_prior must be false (there is no skill prior)")
+            if rl.warmup_policy == "prior":
+                problems.append("rl.warmup_policy 'prior' needs a skill prior")
+            if rl.sac:
+                problems.append("rl.sac needs skills (SkiMo+SAC / SPiRL)")
+            if problems:
+                raise ValueError(
+                    "model.low_level 'primitive' (a flat method, no skills): " + "; ".join(problems)
+                )
+        elif self.env.kind == "control":
+            raise ValueError(
+                "env.kind 'control' has no offline data or skills: use a flat method "
+                "(model.low_level: primitive, e.g. --preset tdmpc)"
+            )
+        if not rl.use_prior:
+            if rl.prior_reg_critic:
+                raise ValueError("rl.prior_reg_critic needs rl.use_prior (it is the prior's KL)")
+            if rl.alpha_lr > 0 and rl.target_divergence is not None:
+                raise ValueError(
+                    "rl.use_prior false: alpha tuning reads the prior KL; set rl.alpha_lr: 0 or "
+                    "rl.target_divergence: null"
+                )
         return self
 
     @property

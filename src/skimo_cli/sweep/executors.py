@@ -35,6 +35,7 @@ from skimo_cli.errors import EnvironmentSetupError, PresetError, SkimoError, Usa
 from skimo_cli.sweep.plan import (
     CELL_FILE,
     EXTERNAL,
+    NONE,
     Plan,
     PretrainCell,
     TrainCell,
@@ -93,6 +94,8 @@ def cell_spec(
         if cell.pretraining == EXTERNAL:
             assert plan.external is not None
             spec["pretrained"] = plan.external["checkpoint"]
+        elif cell.pretraining == NONE:
+            spec["pretraining"] = {"id": NONE}  # a flat method: trains from scratch
         else:
             pre = next(p for p in plan.pretrainings if p.id == cell.pretraining)
             spec["pretraining"] = {
@@ -209,7 +212,7 @@ def _run_cell(spec: dict[str, Any], runs_dir: Path) -> dict[str, Any]:
         )
     else:
         pretrained = spec["pretrained"]
-        if pretrained is None:
+        if pretrained is None and spec["pretraining"]["id"] != NONE:
             pre = spec["pretraining"]
             pcell = PretrainCell(pre["id"], pre["label"], pre["runs_dir"], [], None, pre["expect"])
             pretrained = str(find_cell_run(Path(pre["runs_dir"]), pcell))

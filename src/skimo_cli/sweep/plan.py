@@ -47,6 +47,7 @@ FORMAT = "skimo-sweep"
 VERSION = 1
 SHARED = "shared"
 EXTERNAL = "external"
+NONE = "none"  # the pre-training "id" of a flat method's cells (TD-MPC): nothing pre-trained
 # A run that no process of this sweep holds but whose files changed this recently may still be
 # written by a process started by hand (`skimo train ... --runs-dir OUT/cells/...`): never resume it.
 LIVE_WINDOW_S = 300.0
@@ -97,6 +98,11 @@ METHOD_VARIANTS: dict[str, str] = {
     "spirl": "SPiRL (Fig. 4): skills and prior pre-trained without the model, then "
     "prior-regularised SAC in skill space (presets/spirl.yaml, algorithm.md §10); its own "
     "pre-training",
+    "spirl_tdmpc": "SPiRL+TD-MPC (Fig. 4): frozen SPiRL skills and prior, a TD-MPC model and "
+    "policy learned from scratch in skill space (presets/spirl_tdmpc.yaml, algorithm.md §10); "
+    "shares SPiRL's pre-training",
+    "tdmpc": "TD-MPC (Fig. 4): flat model-based RL on primitive actions, no skills, no prior, no "
+    "offline data (presets/tdmpc.yaml, algorithm.md §10); nothing pre-trained",
 }
 
 
@@ -426,12 +432,21 @@ def build_plan(spec: SweepSpec, *, now: _dt.datetime | None = None) -> Plan:
             steps=spec.pretrain_steps, expect=preset_to_dict(preset),
         )  # fmt: skip
 
+    by_content: dict[str, PretrainCell] = {}  # groups whose pre-trainings are the same share one
     for g in groups:
+        if load_preset(base, overlays, [*spec.sets, *g.sets]).model.low_level == "primitive":
+            g.own_pretraining, g.pretraining = False, NONE  # a flat method: nothing to pre-train
+            continue
         if g.own_pretraining:
             cell = _pretrain_cell(g.label, [*spec.sets, *g.sets])
+            key = _pretraining_key(cell.expect)
+            if key in by_content:
+                g.pretraining = by_content[key].id
+                continue
+            by_content[key] = cell
             pretrainings.append(cell)
             g.pretraining = cell.id
-    shared = [g for g in groups if not g.own_pretraining]
+    shared = [g for g in groups if not g.own_pretraining and g.pretraining != NONE]
     if shared:
         if spec.pretrained is not None:
             external = _external_pretrained(
@@ -481,6 +496,13 @@ def build_plan(spec: SweepSpec, *, now: _dt.datetime | None = None) -> Plan:
         out=out, spec=normalised, preset_name=base_preset.name, param=key, groups=groups,
         pretrainings=pretrainings, cells=cells, external=external,
     )  # fmt: skip
+
+
+def _pretraining_key(expect: dict[str, Any]) -> str:
+    """What a pre-training learns from (env, model, pre-training fields): equal keys, equal runs."""
+    return json.dumps(
+        {k: expect.get(k) for k in ("env", "model", "pretrain", "seed")}, sort_keys=True
+    )
 
 
 def _external_pretrained(
@@ -706,6 +728,8 @@ def inspect_plan(plan: Plan, *, check_live: bool = True) -> dict[str, CellState]
         pre: Path | None
         if c.pretraining == EXTERNAL:
             pre = Path(plan.external["run"]) if plan.external else None
+        elif c.pretraining == NONE:
+            pre = None
         else:
             st = states[c.pretraining]
             pre = Path(st.run) if st.status == "done" and st.run else None

@@ -72,7 +72,13 @@ class TrainRun:
         self.spec = env_spec(preset)
         self.env = make_env(preset)
         self.learner = RLLearner.from_pretrained(pretrained, preset, device)
-        self.agent = SkiMoAgent(self.learner.model, self.learner.policy, preset, device)
+        self.agent = SkiMoAgent(
+            self.learner.model,
+            self.learner.policy,
+            preset,
+            device,
+            frozen_prior=self.learner.frozen,
+        )
         self.replay = EpisodeReplay(preset.env.obs_dim, preset.model.skill_dim, self.rl.buffer_size)
         self.rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2,)))
         self.update_gen = torch.Generator(device="cpu").manual_seed(seed + 11)
