@@ -36,13 +36,24 @@ def _sync(device) -> None:
 
 
 def _timed(fn, device, warmup: int, timed: int) -> list[float]:
+    """Seconds per call. On CUDA the timed calls run under ``torch.cuda.set_sync_debug_mode
+    ("error")``: a call that makes the host wait for the device (an ``.item()``, a ``float()``
+    of a CUDA tensor, a blocking copy) fails the benchmark instead of being timed."""
+    import torch
+
     for _ in range(warmup):
         fn()
     _sync(device)
     out = []
     for _ in range(timed):
         t = time.perf_counter()
-        fn()
+        if device.type == "cuda":
+            torch.cuda.set_sync_debug_mode("error")
+        try:
+            fn()
+        finally:
+            if device.type == "cuda":
+                torch.cuda.set_sync_debug_mode("default")
         _sync(device)
         out.append(time.perf_counter() - t)
     return out
@@ -59,9 +70,9 @@ def plan_case(name: str, device, warmup: int, timed: int) -> dict:
     cem, rl = preset.cem, preset.rl
     schedule = planning_schedule(cem, rl, max(cem.horizon_decay_steps, cem.std_decay_steps))
     model = build_model(preset).to(device)
-    g = torch.Generator().manual_seed(0)  # the engine's generator (on the CPU today)
+    g = torch.Generator(device=device).manual_seed(0)  # the engine's generators: on the device
     with torch.no_grad():
-        h0 = model.encode(torch.randn(preset.env.obs_dim, generator=g).to(device))
+        h0 = model.encode(torch.randn(preset.env.obs_dim, generator=g, device=device))
     fns = PlannerModel.from_model(model, model.prior)
 
     def plan() -> None:
@@ -91,9 +102,12 @@ def rl_update_case(name: str, device, warmup: int, timed: int) -> dict:
         "state": {"model": model.state_dict()},
     }
     learner = RLLearner.from_pretrained(payload, preset, device)
-    g = torch.Generator().manual_seed(0)
-    batch = synthetic_batch(preset, g)
-    times = _timed(lambda: learner.update(batch, g), device, warmup, timed)
+    batch = {
+        k: v.to(device)
+        for k, v in synthetic_batch(preset, torch.Generator().manual_seed(0)).items()
+    }
+    g = torch.Generator(device=device).manual_seed(0)
+    times = _timed(lambda: learner.update_tensors(batch, g), device, warmup, timed)
     return {
         "case": f"rl update {name} B={preset.rl.batch_size}",
         "median_s": statistics.median(times),
@@ -111,9 +125,12 @@ def pretrain_update_case(name: str, device, warmup: int, timed: int) -> dict:
 
     preset = load_preset(name, [])
     learner = PretrainLearner(build_model(preset), preset, device)
-    g = torch.Generator().manual_seed(0)
-    batch = synthetic_batch(preset, g)
-    times = _timed(lambda: learner.update(batch, g), device, warmup, timed)
+    batch = {
+        k: v.to(device)
+        for k, v in synthetic_batch(preset, torch.Generator().manual_seed(0)).items()
+    }
+    g = torch.Generator(device=device).manual_seed(0)
+    times = _timed(lambda: learner.update_tensors(batch, g), device, warmup, timed)
     return {
         "case": f"pretrain update {name} B={preset.pretrain.batch_size}",
         "median_s": statistics.median(times),

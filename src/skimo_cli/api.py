@@ -541,7 +541,7 @@ def evaluate(
             mcap.log("/eval/camera", compressed_image(frame, ts), log_time_ns=ts,
                      schema_name="foxglove.CompressedImage", schema=COMPRESSED_IMAGE_SCHEMA)  # fmt: skip
 
-        gen = torch.Generator(device="cpu").manual_seed(s)
+        gen = torch.Generator(device=dev).manual_seed(s)  # on the agent's device
         try:
             results = run_episodes(
                 agent,

@@ -39,6 +39,7 @@ def test_presets_list_json():
         "kitchen",
         "maze",
         "misaligned_kitchen",
+        "pendulum",
     ]
 
 

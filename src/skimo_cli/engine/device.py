@@ -28,3 +28,24 @@ def resolve_device(name: str = "auto") -> torch.device:
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise UsageError(f"--device {name}: no CUDA device is available (use --device cpu)")
     return torch.device(name)
+
+
+def restore_generator(gen: torch.Generator, state: torch.Tensor, what: str) -> None:
+    """``gen.set_state(state)`` for a checkpoint's generator; a CheckpointError naming the
+    device when the state is another device's (a CPU and a CUDA generator keep different
+    states, so a run continues its random streams exactly only on the kind of device it ran on).
+    """
+    import torch
+
+    from skimo_cli.errors import CheckpointError
+
+    state = state.to(dtype=torch.uint8, device="cpu")
+    try:
+        gen.set_state(state)
+    except RuntimeError:
+        other = "cpu" if gen.device.type != "cpu" else "cuda"
+        raise CheckpointError(
+            f"{what}: its random generator state is from a {other} run, not {gen.device.type}; "
+            f"resume it with --device {other} (random streams continue only on the same kind of "
+            "device)"
+        ) from None

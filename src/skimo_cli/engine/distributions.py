@@ -59,18 +59,20 @@ _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 def standard_normal(shape: tuple[int, ...], generator: torch.Generator, like: Tensor) -> Tensor:
     """N(0, I) noise of ``shape`` drawn from ``generator`` on *its* device, with the dtype and
-    device of ``like`` (a CPU generator then gives the same numbers whatever the model's device).
+    device of ``like``. The loops keep their generators on the model's device (issue 28), so
+    the final move is a no-op there; a CPU generator still works for a device tensor.
     """
     eps = torch.randn(shape, generator=generator, dtype=like.dtype, device=generator.device)
     return eps.to(like.device, non_blocking=True)
 
 
-def draw_key(generator: torch.Generator) -> int:
-    """One key in [0, 2^63 - 1) from ``generator`` (one int64 draw on its device)."""
-    return int(torch.randint(0, 2**63 - 1, (), generator=generator, device=generator.device))
+def draw_key(generator: torch.Generator) -> Tensor:
+    """One key in [0, 2^63 - 1) from ``generator``: a 0-dim int64 tensor on its device (not
+    read back to the host: on a GPU the Philox stream takes it as a tensor)."""
+    return torch.randint(0, 2**63 - 1, (), generator=generator, device=generator.device)
 
 
-def kl_noise(key: int, shape: tuple[int, ...], like: Tensor) -> Tensor:
+def kl_noise(key: int | Tensor, shape: tuple[int, ...], like: Tensor) -> Tensor:
     """Standard normals [*shape] for ``key`` with the dtype and device of ``like``.
 
     CPU: ``key``'s Philox stream from the native kernel (module docstring); without the native
@@ -80,6 +82,7 @@ def kl_noise(key: int, shape: tuple[int, ...], like: Tensor) -> Tensor:
     draws the numbers the CPU kernel does.
     """
     if like.device.type == "cpu":
+        key = int(key)  # the CPU kernels take the key as a number (a CPU read: no device wait)
         out = torch.empty(shape, dtype=torch.float32)
         if native.try_kl_normal(key, out):
             return out if like.dtype == torch.float32 else out.to(like.dtype)

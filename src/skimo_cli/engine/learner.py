@@ -54,6 +54,59 @@ def _adam(
     return torch.optim.Adam(params, lr=lr, eps=eps, weight_decay=0.0, fused=fused, foreach=None)
 
 
+class MetricSums:
+    """Running sums of per-update metrics kept on the device: one stacked float64 vector per
+    add, read back to the host only by :meth:`floats` (one transfer for every metric), so the
+    loops read their metrics once per logging interval instead of once per update (issue 28).
+
+    float64 sums of the float32 values in the order added: the same arithmetic as summing the
+    Python floats one by one, so the logged numbers are those a float-by-float sum gives.
+    """
+
+    def __init__(self) -> None:
+        self.keys: tuple[str, ...] = ()
+        self.total: Tensor | None = None
+        self.count = 0
+
+    def add(self, metrics: dict[str, Tensor]) -> None:
+        if self.total is None:
+            self.keys = tuple(metrics)
+        elif tuple(metrics) != self.keys:
+            raise ValueError(f"metric keys changed: {sorted(metrics)} != {sorted(self.keys)}")
+        vec = torch.stack([torch.as_tensor(metrics[k]).reshape(()) for k in self.keys])
+        vec = vec.to(_SUM_DTYPE.get(vec.device.type, torch.float64))
+        self.total = vec if self.total is None else self.total + vec
+        self.count += 1
+
+    def mean(self) -> dict[str, Tensor]:
+        """The means as 0-dim tensors on the device (no host read)."""
+        if self.total is None:
+            return {}
+        m = self.total / self.count
+        return dict(zip(self.keys, m.unbind(0), strict=True))
+
+    def floats(self, *, mean: bool = True) -> dict[str, float]:
+        """The means (or sums) as floats: the one host read."""
+        if self.total is None:
+            return {}
+        vec = self.total / self.count if mean else self.total
+        return dict(zip(self.keys, vec.tolist(), strict=True))
+
+    @classmethod
+    def from_floats(cls, sums: dict[str, float], count: int, device: torch.device) -> MetricSums:
+        """Sums saved by ``floats(mean=False)`` (a checkpoint's accumulator), back on ``device``."""
+        out = cls()
+        if sums:
+            out.keys = tuple(sums)
+            dtype = _SUM_DTYPE.get(device.type, torch.float64)
+            out.total = torch.tensor([sums[k] for k in out.keys], dtype=dtype, device=device)
+        out.count = count
+        return out
+
+
+_SUM_DTYPE = {"mps": torch.float32}  # MPS has no float64; every other device sums in float64
+
+
 class PretrainLearner:
     """Gradient updates of Eq. 5 for ``model`` (moved to ``device``)."""
 
@@ -92,17 +145,24 @@ class PretrainLearner:
         self.num_updates = 0
 
     def update(self, batch: dict[str, Tensor], generator: torch.Generator) -> dict[str, float]:
-        """One gradient update on ``batch`` (see ``pretrain_loss``); returns float metrics."""
+        """:meth:`update_tensors` with its metrics read back as floats (one host read each)."""
+        return {k: float(v) for k, v in self.update_tensors(batch, generator).items()}
+
+    def update_tensors(
+        self, batch: dict[str, Tensor], generator: torch.Generator
+    ) -> dict[str, Tensor]:
+        """One gradient update on ``batch`` (see ``pretrain_loss``); its metrics as detached
+        0-dim tensors on the device (no host read: the loop reads them per logging interval)."""
         batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
         for opt in self.optimizers.values():
             opt.zero_grad(set_to_none=True)
         losses, metrics = pretrain_loss(self.model, batch, self.cfg, generator)
         losses.total.backward()
-        out = {k: float(v) for k, v in metrics.items()}
+        out = {k: v.detach() for k, v in metrics.items()}
         for name, opt in self.optimizers.items():
             params = [p for p in self.param_sets[name] if p.grad is not None]
             norm = torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip, foreach=True)
-            out[f"grad_norm/{name}"] = float(norm)
+            out[f"grad_norm/{name}"] = norm.detach()
             opt.step()
         self.num_updates += 1
         if self.num_updates % self.cfg.target_update_freq == 0:

@@ -17,7 +17,7 @@ _PHILOX_W = (0x9E3779B9, 0xBB67AE85)
 _M32 = 0xFFFFFFFF
 
 
-def _philox_words(key: int, blocks: int, device: torch.device) -> list[Tensor]:
+def _philox_words(key: int | Tensor, blocks: int, device: torch.device) -> list[Tensor]:
     """Philox4x32-10 of counters (b, 0, 0, 0), b < blocks, with PyTorch int64 ops: the four
     32-bit words [blocks] each. int64 products of two 32-bit values wrap modulo 2^64, so their
     low and high halves are exact after masking."""
@@ -43,9 +43,9 @@ def _box_muller(a: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
     return rho * torch.cos(theta), rho * torch.sin(theta)
 
 
-def philox_normal(key: int, n: int, device: torch.device | str) -> Tensor:
+def philox_normal(key: int | Tensor, n: int, device: torch.device | str) -> Tensor:
     """The first ``n`` normals of ``key``'s stream in PyTorch integer ops, float32 [n] on
-    ``device``: normal 64 g + 16 j + l comes from Philox block 16 g + l, its words (r0, r1) for
+    ``device`` (``key``: a number, or a 0-dim int64 tensor on ``device``, read on the device): normal 64 g + 16 j + l comes from Philox block 16 g + l, its words (r0, r1) for
     j = 0, 1 (cos, sin) and (r2, r3) for j = 2, 3 (the definition in ``_native.c``)."""
     groups = -(-n // 64)
     r = [w.view(groups, 16) for w in _philox_words(key, 16 * groups, torch.device(device))]

@@ -58,16 +58,42 @@ class WindowSampler:
         self.observations = dataset.observations
         self.actions = dataset.actions
         self._steps = np.arange(window)
+        self._device_data: tuple[Any, Any, Any] | None = None  # (device, obs, actions) copies
 
     def __len__(self) -> int:
         return int(self.spans.sum())
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        """``{"obs": [B, W, obs_dim], "actions": [B, W - 1, action_dim]}`` float32."""
+    def _rows(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
         which = rng.integers(0, len(self.trajectories), size=batch_size)
         offset = np.floor(rng.random(batch_size) * self.spans[which]).astype(np.int64)
-        rows = (self.starts[which] + offset)[:, None] + self._steps[None, :]
+        return (self.starts[which] + offset)[:, None] + self._steps[None, :]  # [B, W]
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """``{"obs": [B, W, obs_dim], "actions": [B, W - 1, action_dim]}`` float32."""
+        rows = self._rows(batch_size, rng)
         return {"obs": self.observations[rows], "actions": self.actions[rows[:, :-1]]}
+
+    def sample_torch(
+        self, batch_size: int, rng: np.random.Generator, device: Any, *, mirror: bool | None = None
+    ) -> dict:
+        """:meth:`sample` as tensors on ``device``, the same windows (the same draws from
+        ``rng``). Off the CPU the dataset is copied to the device once and the batch is gathered
+        there: per batch only the [B, W] row indices cross to the device (asynchronously).
+        ``mirror``: force the device copy on or off (default: on off the CPU)."""
+        import torch
+
+        device = torch.device(device)
+        if not (device.type != "cpu" if mirror is None else mirror):
+            return {k: torch.from_numpy(v) for k, v in self.sample(batch_size, rng).items()}
+        if self._device_data is None or self._device_data[0] != device:
+            self._device_data = (
+                device,
+                torch.from_numpy(self.observations).to(device),
+                torch.from_numpy(self.actions).to(device),
+            )
+        _, obs, actions = self._device_data
+        rows = torch.from_numpy(self._rows(batch_size, rng)).to(device, non_blocking=True)
+        return {"obs": obs[rows], "actions": actions[rows[:, :-1]]}
 
     def fixed(self, count: int, seed: int = 12345) -> dict[str, np.ndarray]:
         """A deterministic set of windows (validation, logging): independent of training RNG."""
@@ -113,6 +139,8 @@ class EpisodeReplay:
         self.lengths: list[int] = []  # K_e
         self._n_obs = 0
         self._n_tr = 0
+        # + 1 whenever stored rows move (eviction, a reload): a device copy then rebuilds
+        self._generation = getattr(self, "_generation", -1) + 1
 
     # -- storage -------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -173,6 +201,7 @@ class EpisodeReplay:
         self.lengths = self.lengths[drop:]
         self._n_obs -= o0
         self._n_tr -= t0
+        self._generation += 1
 
     def episode(self, e: int) -> dict[str, np.ndarray]:
         o, t, k = self.obs_off[e], self.tr_off[e], self.lengths[e]
@@ -187,8 +216,9 @@ class EpisodeReplay:
     def can_sample(self, n: int) -> bool:
         return any(k >= n for k in self.lengths)
 
-    def sample(self, batch_size: int, n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        """``obs`` [B, N+1, obs_dim], ``skills`` [B, N, Z], ``rewards`` [B, N], ``dones`` [B, N]."""
+    def _rows(
+        self, batch_size: int, n: int, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray]:
         lengths = np.asarray(self.lengths, dtype=np.int64)
         eligible = np.flatnonzero(lengths >= n)
         if len(eligible) == 0:
@@ -198,12 +228,74 @@ class EpisodeReplay:
         t = np.minimum(np.floor(rng.random(batch_size) * k).astype(np.int64), k - n)
         obs_rows = (np.asarray(self.obs_off, dtype=np.int64)[e] + t)[:, None] + np.arange(n + 1)
         tr_rows = (np.asarray(self.tr_off, dtype=np.int64)[e] + t)[:, None] + np.arange(n)
+        return obs_rows, tr_rows
+
+    def sample(self, batch_size: int, n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """``obs`` [B, N+1, obs_dim], ``skills`` [B, N, Z], ``rewards`` [B, N], ``dones`` [B, N]."""
+        obs_rows, tr_rows = self._rows(batch_size, n, rng)
         return {
             "obs": self._obs[obs_rows],
             "skills": self._skills[tr_rows],
             "rewards": self._rewards[tr_rows],
             "dones": self._dones[tr_rows],
         }
+
+    def sample_torch(
+        self,
+        batch_size: int,
+        n: int,
+        rng: np.random.Generator,
+        device: Any,
+        *,
+        mirror: bool | None = None,
+    ) -> dict:
+        """:meth:`sample` as tensors on ``device``: the same windows (the same draws from
+        ``rng``). Off the CPU a copy of the buffer lives on the device, extended by each new
+        episode (rebuilt after an eviction), and the batch is gathered there: per batch only the
+        row indices cross to the device, asynchronously. ``mirror``: force the device copy on
+        or off (default: on off the CPU)."""
+        import torch
+
+        device = torch.device(device)
+        if not (device.type != "cpu" if mirror is None else mirror):
+            return {k: torch.from_numpy(v) for k, v in self.sample(batch_size, n, rng).items()}
+        rows_on = self._device_mirror(device)
+        obs_rows, tr_rows = (
+            torch.from_numpy(r).to(device, non_blocking=True)
+            for r in self._rows(batch_size, n, rng)
+        )
+        return {
+            "obs": rows_on["obs"][obs_rows],
+            "skills": rows_on["skills"][tr_rows],
+            "rewards": rows_on["rewards"][tr_rows],
+            "dones": rows_on["dones"][tr_rows],
+        }
+
+    def _device_mirror(self, device: Any) -> dict:
+        """The stored rows on ``device``: copies only what was added since the last call."""
+        import torch
+
+        m = getattr(self, "_mirror", None)
+        if m is None or m["device"] != device or m["generation"] != self._generation:
+            m = {"device": device, "generation": self._generation, "n_obs": 0, "n_tr": 0}
+            for key, arr in self._arrays().items():
+                m[key] = torch.empty((len(arr), *arr.shape[1:]), dtype=torch.float32, device=device)
+            self._mirror = m
+        for key, arr in self._arrays().items():
+            if len(arr) > len(m[key]):  # the host arrays grew: grow the copy the same way
+                grown = torch.empty((len(arr), *arr.shape[1:]), dtype=torch.float32, device=device)
+                grown[: len(m[key])] = m[key]
+                m[key] = grown
+        for key, arr in self._arrays().items():
+            lo, hi = (m["n_obs"], self._n_obs) if key == "obs" else (m["n_tr"], self._n_tr)
+            if hi > lo:
+                m[key][lo:hi] = torch.from_numpy(arr[lo:hi]).to(device)
+        m["n_obs"], m["n_tr"] = self._n_obs, self._n_tr
+        return m
+
+    def _arrays(self) -> dict[str, np.ndarray]:
+        return {"obs": self._obs, "skills": self._skills, "rewards": self._rewards,
+                "dones": self._dones}  # fmt: skip
 
     # -- checkpoints -------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

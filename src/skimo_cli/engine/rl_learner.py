@@ -326,14 +326,22 @@ class RLLearner:
         return self.log_alpha.detach().exp() if self.log_alpha is not None else self.cfg.alpha
 
     # -- one update ----------------------------------------------------------------------------
-    def _step(self, name: str) -> float:
+    def _step(self, name: str) -> Tensor:
         params = [p for p in self.param_sets[name] if p.grad is not None]
         norm = torch.nn.utils.clip_grad_norm_(params, self.grad_clip, foreach=True)
         self.optimizers[name].step()
-        return float(norm)
+        return norm.detach()
 
     def update(self, batch: dict[str, Tensor], generator: torch.Generator) -> dict[str, float]:
-        """One downstream update on ``batch`` (see ``rl_losses``); returns float metrics.
+        """:meth:`update_tensors` with its metrics read back as floats (one host read each)."""
+        return {k: float(v) for k, v in self.update_tensors(batch, generator).items()}
+
+    def update_tensors(
+        self, batch: dict[str, Tensor], generator: torch.Generator
+    ) -> dict[str, Tensor]:
+        """One downstream update on ``batch`` (see ``rl_losses``); returns its metrics as
+        detached 0-dim tensors on the device: nothing here waits for the device (no host read),
+        so the loops read the metrics once per update round.
 
         batch: ``obs`` [B, N+1, obs_dim], ``skills`` [B, N, Z], ``rewards`` [B, N],
         ``dones`` [B, N] (float). Order: model step -> actor step -> alpha step -> target EMA.
@@ -341,7 +349,7 @@ class RLLearner:
         batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
         cfg, nets = self.cfg, self.nets
         alpha = self._alpha_tensor()
-        out: dict[str, float] = {"alpha": float(alpha)}
+        out: dict[str, Tensor] = {"alpha": torch.as_tensor(alpha, device=self.device).detach()}
 
         self.optimizers["model"].zero_grad(set_to_none=True)
         latents = encode_batch(nets, batch["obs"])
@@ -364,7 +372,7 @@ class RLLearner:
             )
             loss_alpha.backward()
             self._step("alpha")
-            out["alpha/loss"] = float(al_metrics["alpha/loss"])
+            out["alpha/loss"] = al_metrics["alpha/loss"]
 
         if "decoder" in self.optimizers:  # logs only: O follows E_psi (sg(h): no gradient to E)
             self.optimizers["decoder"].zero_grad(set_to_none=True)
@@ -372,12 +380,12 @@ class RLLearner:
             nll = -self.model.decoder.log_prob(latents.h.detach(), latents.obs).mean()
             nll.backward()
             out["grad_norm/decoder"] = self._step("decoder")
-            out["decoder/nll"] = float(nll.detach())
+            out["decoder/nll"] = nll.detach()
 
         self.num_updates += 1
         if self.num_updates % cfg.target_update_freq == 0:
             self.model.soft_update_target(cfg.target_tau)
-        out.update({k: float(v) for k, v in metrics.items()})
+        out.update({k: v.detach() for k, v in metrics.items()})
         return out
 
     # -- checkpoints ---------------------------------------------------------------------------

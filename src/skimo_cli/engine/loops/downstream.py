@@ -29,6 +29,8 @@ import torch
 
 from skimo_cli.engine.agent import SkiMoAgent
 from skimo_cli.engine.checkpoint import load_for_resume, save_checkpoint
+from skimo_cli.engine.device import restore_generator
+from skimo_cli.engine.learner import MetricSums
 from skimo_cli.engine.loops.evaluate import subtask_flags
 from skimo_cli.engine.loops.hooks import TrainHooks
 from skimo_cli.engine.replay import EpisodeReplay, rng_from_state, rng_state
@@ -81,8 +83,9 @@ class TrainRun:
         )
         self.replay = EpisodeReplay(preset.env.obs_dim, preset.model.skill_dim, self.rl.buffer_size)
         self.rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2,)))
-        self.update_gen = torch.Generator(device="cpu").manual_seed(seed + 11)
-        self.act_gen = torch.Generator(device="cpu").manual_seed(seed + 12)
+        # generators on the run's device: no CPU generator feeds a device tensor (issue 28)
+        self.update_gen = torch.Generator(device=device).manual_seed(seed + 11)
+        self.act_gen = torch.Generator(device=device).manual_seed(seed + 12)
         self.pretrained_path = str(pretrained.get("path", ""))
         self.env_step = 0
         self.episodes = 0
@@ -143,8 +146,8 @@ class TrainRun:
         ckpt = load_for_resume(self.run, "train", self.preset, self.learner)
         self.replay.load_state_dict(ckpt["replay"])
         self.rng = rng_from_state(ckpt["rng"]["replay"])
-        self.update_gen.set_state(ckpt["rng"]["update"])
-        self.act_gen.set_state(ckpt["rng"]["act"])
+        restore_generator(self.update_gen, ckpt["rng"]["update"], str(self.run))
+        restore_generator(self.act_gen, ckpt["rng"]["act"], str(self.run))
         if ckpt["rng"]["env"] is not None:
             self.env.reset(seed=self.seed)  # creates the generator; its state is replaced next
             self.env.unwrapped.np_random.bit_generator.state = ckpt["rng"]["env"]
@@ -175,18 +178,13 @@ class TrainRun:
                 // self.rl.env_steps_per_update
             )
         self.burst_done = True
-        sums: dict[str, float] = {}
+        sums = MetricSums()  # on the device: the round's metrics are read back once, at its end
         for _ in range(k):
-            batch = {
-                key: torch.from_numpy(v)
-                for key, v in self.replay.sample(self.rl.batch_size, n, self.rng).items()
-            }
-            metrics = self.learner.update(batch, self.update_gen)
-            for key, v in metrics.items():
-                sums[key] = sums.get(key, 0.0) + v
+            batch = self.replay.sample_torch(self.rl.batch_size, n, self.rng, self.device)
+            sums.add(self.learner.update_tensors(batch, self.update_gen))
         self.updates += k
         self.schedule_step = self.env_step
-        return {key: v / k for key, v in sums.items()}
+        return sums.floats()
 
     # -- episodes ------------------------------------------------------------------------------
     def _reset(self, env: Any, seed: int | None) -> np.ndarray:
@@ -288,7 +286,7 @@ class TrainRun:
         """Evaluation episodes without exploration noise (periodic evaluation, §5)."""
         from skimo_cli.engine.loops.evaluate import run_episodes, summarize
 
-        gen = torch.Generator(device="cpu").manual_seed(self.seed + 1000 + self.env_step)
+        gen = torch.Generator(device=self.device).manual_seed(self.seed + 1000 + self.env_step)
         results = run_episodes(
             self.agent, self._eval_env(), self.preset, episodes, seed=self.seed + 10_000,
             generator=gen, schedule_step=self.schedule_step,

@@ -31,7 +31,8 @@ import torch
 
 from skimo_cli.data.formats import Dataset
 from skimo_cli.engine.checkpoint import load_for_resume, save_checkpoint
-from skimo_cli.engine.learner import PretrainLearner
+from skimo_cli.engine.device import restore_generator
+from skimo_cli.engine.learner import MetricSums, PretrainLearner
 from skimo_cli.engine.loops.hooks import PretrainHooks
 from skimo_cli.engine.losses import pretrain_loss
 from skimo_cli.engine.replay import WindowSampler, rng_from_state, rng_state, split_indices
@@ -165,12 +166,11 @@ class PretrainRun:
         self.model = build_model(preset, seed=seed)
         self.learner = PretrainLearner(self.model, preset, device)
         self.rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,)))
-        self.gen = torch.Generator(device="cpu").manual_seed(seed + 1)
+        self.gen = torch.Generator(device=device).manual_seed(seed + 1)  # on the run's device
         self.step = 0
         self.mcap: McapLog | None = None  # the open log while run_until runs
         self.log_position: dict[str, Any] | None = None  # the restored checkpoint's log position
-        self.accum: dict[str, float] = {}
-        self.accum_count = 0
+        self.accum = MetricSums()  # per-step means since the last metrics line, on the device
         self._timed_checkpoint: Path | None = None  # the newest checkpoint due by time only
         self.clock = time.monotonic  # wall clock of checkpoint_minutes (a test may replace it)
         self.data_sha256 = str(dataset.manifest.get("data_sha256", ""))
@@ -194,7 +194,7 @@ class PretrainRun:
             "dataset_sha256": self.data_sha256,
             "state": self.learner.state_dict(),
             "rng": {"numpy": rng_state(self.rng), "torch": self.gen.get_state()},
-            "accum": {"sums": dict(self.accum), "count": self.accum_count},
+            "accum": {"sums": self.accum.floats(mean=False), "count": self.accum_count},
         }
         if self.mcap is not None:  # where the log stands, so a resumed run continues it there
             payload["log"] = self.log_position = log_position(self.mcap)
@@ -235,42 +235,41 @@ class PretrainRun:
                 f"dataset now has {self.data_sha256[:12]}… (was it regenerated?)"
             )
         self.rng = rng_from_state(ckpt["rng"]["numpy"])
-        self.gen.set_state(ckpt["rng"]["torch"].to(dtype=torch.uint8, device="cpu"))
+        restore_generator(self.gen, ckpt["rng"]["torch"], str(ckpt.get("path", self.run)))
         self.step = int(ckpt["step"])
-        self.accum = dict(ckpt["accum"]["sums"])
-        self.accum_count = int(ckpt["accum"]["count"])
+        self.accum = MetricSums.from_floats(
+            dict(ckpt["accum"]["sums"]), int(ckpt["accum"]["count"]), self.device
+        )
         self.log_position = ckpt.get("log")
 
     # -- one step ------------------------------------------------------------------------------
-    def train_step(self) -> dict[str, float]:
-        """``minibatches_per_step`` updates; returns their mean metrics."""
-        sums: dict[str, float] = {}
-        k = self.cfg.minibatches_per_step
-        for _ in range(k):
-            batch = {
-                kk: torch.from_numpy(v)
-                for kk, v in self.train.sample(self.cfg.batch_size, self.rng).items()
-            }
-            m = self.learner.update(batch, self.gen)
-            for key, v in m.items():
-                sums[key] = sums.get(key, 0.0) + v
+    def train_step(self) -> dict[str, torch.Tensor]:
+        """``minibatches_per_step`` updates; returns their mean metrics as 0-dim tensors on the
+        device (added to the logging accumulator; nothing is read back to the host here)."""
+        sums = MetricSums()
+        for _ in range(self.cfg.minibatches_per_step):
+            batch = self.train.sample_torch(self.cfg.batch_size, self.rng, self.device)
+            sums.add(self.learner.update_tensors(batch, self.gen))
         self.step += 1
-        mean = {key: v / k for key, v in sums.items()}
-        for key, v in mean.items():
-            self.accum[key] = self.accum.get(key, 0.0) + v
-        self.accum_count += 1
+        mean = sums.mean()
+        self.accum.add(mean)
         return mean
 
+    @property
+    def accum_count(self) -> int:
+        return self.accum.count
+
     def flush_train_metrics(self) -> dict[str, float]:
-        out = {key: v / max(self.accum_count, 1) for key, v in self.accum.items()}
-        self.accum, self.accum_count = {}, 0
+        """The mean of the steps since the last flush, read back once; the accumulator resets."""
+        out = self.accum.floats()
+        self.accum = MetricSums()
         return out
 
     @torch.no_grad()
     def validate(self) -> tuple[dict[str, float], dict[str, torch.Tensor]]:
         self.model.eval()
         try:
-            g = torch.Generator(device="cpu").manual_seed(VAL_SEED)
+            g = torch.Generator(device=self.device).manual_seed(VAL_SEED)
             _losses, metrics = pretrain_loss(self.model, self.val_batch, self.cfg, g)
             out = {k: float(v) for k, v in metrics.items()}
             pred = open_loop_prediction(
@@ -311,12 +310,12 @@ class PretrainRun:
         last_ckpt = self.clock()
         try:
             while self.step < total_steps:
-                step_metrics = self.train_step()
-                if hooks.on_step:
-                    hooks.on_step(self.step, total_steps, step_metrics)
+                self.train_step()
                 # the first step gets a line too: the first metrics come seconds after the start
-                # (log_every is minutes), at the same step in a fresh and a resumed run
-                if self.step % cfg.log_every == 0 or self.step == total_steps or self.step == 1:
+                # (log_every is minutes), at the same step in a fresh and a resumed run. Metrics
+                # are read back from the device only here, once per line.
+                logged = self.step % cfg.log_every == 0 or self.step == total_steps
+                if logged or self.step == 1:
                     last_train = self.flush_train_metrics()
                     elapsed = time.perf_counter() - t0
                     timing = {
@@ -330,6 +329,8 @@ class PretrainRun:
                         _nest(last_train, self.step),
                         log_time_ns=self.step * LOG_NS_PER_STEP,
                     )
+                if hooks.on_step:  # the progress display: the last metrics line's values
+                    hooks.on_step(self.step, total_steps, last_train)
                 if self.step % cfg.val_every == 0 or self.step == total_steps:
                     last_val, pred = self.validate()
                     metrics.write({"step": self.step, "phase": "val", **last_val})
