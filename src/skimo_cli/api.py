@@ -440,7 +440,6 @@ def evaluate(
 
     import torch
 
-    from skimo_cli.engine.agent import SkiMoAgent
     from skimo_cli.engine.checkpoint import load_checkpoint
     from skimo_cli.engine.device import resolve_device
     from skimo_cli.engine.loops.evaluate import (
@@ -450,6 +449,7 @@ def evaluate(
         run_episodes,
         summarize,
     )
+    from skimo_cli.engine.methods import build_agent, build_learner
     from skimo_cli.engine.rl_learner import RLLearner
     from skimo_cli.envs.factory import env_spec, make_env, require_env
     from skimo_cli.fsutil import atomic_write_json
@@ -482,9 +482,9 @@ def evaluate(
             "preset": ckpt["preset"],
             "state": {"model": ckpt["state"]["model"]},
         }
-        learner = RLLearner.from_pretrained(shell, preset, dev)
+        learner = build_learner(shell, preset, dev)  # the run's method (rl.algorithm)
         learner.load_state_dict(ckpt["state"])
-    agent = SkiMoAgent(learner.model, learner.policy, preset, dev, frozen_prior=learner.frozen)
+    agent = build_agent(learner, preset, dev)
     n = episodes or preset.eval.episodes
     s = preset.seed + 20_000 if seed is None else seed
     if ckpt.get("skill_file"):  # no run directory: <runs>/<preset>/<file stem>-skills/eval/

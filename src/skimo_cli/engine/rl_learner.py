@@ -269,6 +269,7 @@ class RLLearner:
             for name, ps in self.param_sets.items()
         }
         self.grad_clip = pcfg.grad_clip if cfg.grad_clip is None else cfg.grad_clip
+        self.window = cfg.planning_horizon  # skill transitions per replay window
         self.nets = RLNets(self.model, self.policy, self.frozen)
         self.num_updates = 0
 

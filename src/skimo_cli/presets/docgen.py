@@ -13,7 +13,7 @@ from pydantic import BaseModel
 from skimo_cli.presets.loader import available_presets, load_preset, preset_to_dict
 from skimo_cli.presets.schema import Preset
 
-_SECTIONS = ("env", "model", "pretrain", "rl", "cem", "eval")
+_SECTIONS = ("env", "model", "pretrain", "rl", "cem", "eval", "dreamer")
 
 
 def _fmt(v: Any) -> str:

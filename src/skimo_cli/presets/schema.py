@@ -431,6 +431,13 @@ class RLConfig(_Frozen):
         description="Grad-norm clip of the RL optimisers; null: pretrain.grad_clip (SkiMo's code "
         "uses one value for both). TD-MPC and SPiRL+TD-MPC: 10 (their configs' grad_clip).",
     )
+    algorithm: Literal["skimo", "dreamer"] = Field(
+        default="skimo",
+        description="The downstream learner. 'skimo': the TD-MPC-style latent model, critic and "
+        "actor of Eqs. 6-7 (SkiMo, its ablations, SPiRL, TD-MPC, SPiRL+TD-MPC). 'dreamer': an "
+        "RSSM world model with a lambda-return actor-critic on imagined rollouts (Dreamer, "
+        "SPiRL+Dreamer; algorithm.md §10; settings in the `dreamer` section).",
+    )
     world_model_init: Literal["pretrained", "scratch"] = Field(
         default="pretrained",
         description="Where downstream RL's E_psi, D, R, Q (and their target) start. 'pretrained' "
@@ -663,6 +670,54 @@ class CEMConfig(_Frozen):
         return self
 
 
+class DreamerConfig(_Frozen):
+    """Dreamer's world model and actor-critic (``rl.algorithm: dreamer``; algorithm.md §10, the
+    rolf Dreamer agent the SkiMo authors ran: SkiMo's config/algo/spirl_dreamer.yaml, rolf's
+    config/algo/dreamer.yaml). Read only by the Dreamer methods."""
+
+    deter_dim: int = Field(default=200, gt=0, description="RSSM deterministic state (§10: 200).")
+    stoch_dim: int = Field(default=30, gt=0, description="RSSM stochastic state (§10: 30).")
+    units: int = Field(
+        default=400, gt=0, description="Width of the reward, actor and critic MLPs (num_units 400)."
+    )
+    embed_dim: int = Field(
+        default=256, gt=0, description="Observation embedding (encoder embed_dim 256)."
+    )
+    encoder_hidden: int = Field(
+        default=256,
+        gt=0,
+        description="Width of the encoder and decoder MLPs (hidden_dims [256, 256]).",
+    )
+    free_nats: float = Field(
+        default=3.0, ge=0, description="KL floor of the model loss (free_nats 3)."
+    )
+    kl_scale: float = Field(default=1.0, ge=0, description="Weight of the KL term (kl_scale 1).")
+    lambda_: float = Field(
+        default=0.95,
+        ge=0,
+        le=1,
+        description="lambda of the lambda-returns (§10: 0.95; gae_lambda).",
+    )
+    imagine_horizon: int = Field(
+        default=15,
+        gt=1,
+        description="Imagined steps per start state (Dreamer 15; SPiRL+Dreamer 5 skills, §10).",
+    )
+    sequence_length: int = Field(
+        default=50,
+        ge=2,
+        description="Observations per training window (batch_length 50; SPiRL+Dreamer meta_batch_length 15).",
+    )
+    model_lr: float = Field(default=6e-4, gt=0, description="World-model learning rate (6e-4).")
+    actor_lr: float = Field(default=8e-5, gt=0, description="Actor learning rate (8e-5).")
+    critic_lr: float = Field(default=8e-5, gt=0, description="Critic learning rate (8e-5).")
+    expl_noise: float = Field(
+        default=0.3,
+        ge=0,
+        description="Std of the Gaussian noise added to training actions (additive_gaussian 0.3).",
+    )
+
+
 class EvalConfig(_Frozen):
     """`skimo eval` defaults."""
 
@@ -692,6 +747,7 @@ class Preset(_Frozen):
     rl: RLConfig
     cem: CEMConfig
     eval: EvalConfig = Field(default_factory=EvalConfig)
+    dreamer: DreamerConfig = Field(default_factory=DreamerConfig)
 
     @model_validator(mode="after")
     def _check(self) -> Preset:
@@ -727,6 +783,10 @@ class Preset(_Frozen):
             raise ValueError(
                 "env.kind 'control' has no offline data or skills: use a flat method "
                 "(model.low_level: primitive, e.g. --preset tdmpc)"
+            )
+        if rl.algorithm == "dreamer" and (rl.use_cem or rl.sac):
+            raise ValueError(
+                "rl.algorithm 'dreamer' acts with its actor: set rl.use_cem: false, rl.sac: false"
             )
         if not rl.use_prior:
             if rl.prior_reg_critic:

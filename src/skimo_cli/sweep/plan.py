@@ -103,6 +103,11 @@ METHOD_VARIANTS: dict[str, str] = {
     "shares SPiRL's pre-training",
     "tdmpc": "TD-MPC (Fig. 4): flat model-based RL on primitive actions, no skills, no prior, no "
     "offline data (presets/tdmpc.yaml, algorithm.md §10); nothing pre-trained",
+    "spirl_dreamer": "SPiRL+Dreamer (Fig. 4): frozen SPiRL skills and prior, an RSSM world model "
+    "and lambda-return actor-critic over imagined skills (presets/spirl_dreamer.yaml, "
+    "algorithm.md §10); shares SPiRL's pre-training",
+    "dreamer": "Dreamer (Fig. 4): flat RSSM world model and actor-critic on primitive actions "
+    "(presets/dreamer.yaml, algorithm.md §10); nothing pre-trained",
 }
 
 

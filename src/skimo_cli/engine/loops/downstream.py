@@ -27,14 +27,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from skimo_cli.engine.agent import SkiMoAgent
 from skimo_cli.engine.checkpoint import load_for_resume, save_checkpoint
 from skimo_cli.engine.device import restore_generator
 from skimo_cli.engine.learner import MetricSums
 from skimo_cli.engine.loops.evaluate import subtask_flags
 from skimo_cli.engine.loops.hooks import TrainHooks
+from skimo_cli.engine.methods import build_agent, build_learner
 from skimo_cli.engine.replay import EpisodeReplay, rng_from_state, rng_state
-from skimo_cli.engine.rl_learner import RLLearner
 from skimo_cli.envs.factory import env_spec, make_env
 from skimo_cli.fsutil import atomic_write_json
 from skimo_cli.presets import Preset, preset_to_dict
@@ -73,14 +72,8 @@ class TrainRun:
         self.rl = preset.rl
         self.spec = env_spec(preset)
         self.env = make_env(preset)
-        self.learner = RLLearner.from_pretrained(pretrained, preset, device)
-        self.agent = SkiMoAgent(
-            self.learner.model,
-            self.learner.policy,
-            preset,
-            device,
-            frozen_prior=self.learner.frozen,
-        )
+        self.learner = build_learner(pretrained, preset, device)  # rl.algorithm's learner
+        self.agent = build_agent(self.learner, preset, device)
         self.replay = EpisodeReplay(preset.env.obs_dim, preset.model.skill_dim, self.rl.buffer_size)
         self.rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2,)))
         # generators on the run's device: no CPU generator feeds a device tensor (issue 28)
@@ -170,7 +163,7 @@ class TrainRun:
 
     # -- updates -------------------------------------------------------------------------------
     def _update_round(self) -> dict[str, float]:
-        n, k = self.rl.planning_horizon, self.rl.minibatches_per_update
+        n, k = self.learner.window, self.rl.minibatches_per_update
         if not self.burst_done and self.rl.warmup_update_burst:
             k += (
                 self.rl.warmup_steps
@@ -208,17 +201,21 @@ class TrainRun:
         hl_obs, hl_skills, hl_rewards, hl_dones = [obs.astype(np.float32)], [], [], []
         path = [obs[:2].copy()]
         prev_mean = None
+        recurrent = getattr(self.agent, "recurrent", False)  # Dreamer carries its RSSM state
         done = False
         ret, t, info = 0.0, 0, {}
         while not done:
             plan_logged = self.env_step >= self.next_plan_log and self.env_step >= rl.warmup_steps
             z, prev_mean, stats = self.agent.choose_skill(
                 obs, env_step=self.env_step, schedule_step=self.schedule_step,
-                prev_mean=prev_mean if self.preset.cem.warm_start else None,
+                prev_mean=prev_mean if (self.preset.cem.warm_start or recurrent) else None,
                 explore=True, generator=self.act_gen,
             )  # fmt: skip
             if plan_logged and mcap is not None and stats:
                 self._log_plan(mcap, obs, stats)
+                self.next_plan_log = self.env_step + rl.plan_log_every
+            elif plan_logged and mcap is not None and recurrent:  # Dreamer: its imagined rollout
+                self._log_dream(mcap, obs, prev_mean)
                 self.next_plan_log = self.env_step + rl.plan_log_every
             skill_reward = 0.0
             z_np = z.cpu().numpy()
@@ -248,7 +245,7 @@ class TrainRun:
             hl_dones.append(1.0 if done else 0.0)  # a timeout counts as terminal (§3.2)
             if self.since_update >= rl.env_steps_per_update:
                 self.since_update = 0
-                if self.env_step >= rl.warmup_steps and self.replay.can_sample(rl.planning_horizon):
+                if self.env_step >= rl.warmup_steps and self.replay.can_sample(self.learner.window):
                     m = self._update_round()
                     if metrics is not None:
                         metrics.write(
@@ -321,6 +318,25 @@ class TrainRun:
                 for j, im in enumerate(imagined)
             ]
             mcap.scene("/train/plan_paths", line_strip_scene(strips, ts), log_time_ns=ts)
+
+    def _log_dream(self, mcap: McapLog, obs: np.ndarray, carry: Any) -> None:
+        """Dreamer's imagined trajectory from the current state (the actor's modes through the
+        RSSM, decoded): ``/train/plan`` with one imagined path and no elites."""
+        ts = self.env_step * self.spec.log_ns_per_step
+        steps = self.preset.dreamer.imagine_horizon
+        g = torch.Generator(device=self.device).manual_seed(self.env_step)
+        imagined = self.agent.dream(carry, steps, g)
+        mcap.log(
+            "/train/plan",
+            {"step": self.env_step, "state": obs, "horizon": steps,
+             "elite_returns": np.zeros(0, np.float32),
+             "elite_skills": np.zeros((0, steps, self.preset.model.skill_dim), np.float32),
+             "imagined_states": imagined[None]},
+            log_time_ns=ts,
+        )  # fmt: skip
+        if self.preset.env.kind == "maze":
+            strip = [("imagined-0", [tuple(p) for p in imagined[:, :2]], (1.0, 0.5, 0.0, 0.8))]
+            mcap.scene("/train/plan_paths", line_strip_scene(strip, ts), log_time_ns=ts)
 
     # -- the loop ------------------------------------------------------------------------------
     def _open_log(self) -> McapLog:

@@ -87,7 +87,7 @@ def run_episodes(
     """
     spec = env_spec(preset)
     big_h = preset.model.skill_horizon
-    warm = preset.cem.warm_start
+    warm = preset.cem.warm_start or getattr(agent, "recurrent", False)  # Dreamer's RSSM state
     results = []
     for i in range(episodes):
         obs, info = env.reset(seed=seed + i)
