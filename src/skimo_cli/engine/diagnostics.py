@@ -152,6 +152,7 @@ def skill_latent_errors(
             ("prior_mode", prior0.mode[i]),
         ):
             s0 = _set_start(env, obs[i, 0].numpy(), seed + i)
+            assert s0 is not None  # the same start as above, which could be set
             s_end, _ = _run_skill(env, model, s0, z, big_h)
             h_pred = model.world.next(h0, z[None])
             real = torch.as_tensor(s_end, dtype=torch.float32)[None]
@@ -163,13 +164,14 @@ def skill_latent_errors(
                 own = _decode_obs(model, model.encode(real))[0]
                 recon.append(float(np.linalg.norm(own[:2] - np.asarray(s_end[:2]))))
         s0 = _set_start(env, obs[i, 0].numpy(), seed + i)
+        assert s0 is not None
         # prior skills, chained over N skills like a downstream window at the end of warm-up
         s, hp, total = s0, h0, 0.0
         for t in range(n):
-            z = model.skill_prior(model.encode(torch.as_tensor(s, dtype=torch.float32)[None]))
-            z = z.rsample(generator)[0]
-            s, ended = _run_skill(env, model, s, z, big_h)
-            hp = model.world.next(hp, z[None])
+            dist = model.skill_prior(model.encode(torch.as_tensor(s, dtype=torch.float32)[None]))
+            zp = dist.rsample(generator)[0]
+            s, ended = _run_skill(env, model, s, zp, big_h)
+            hp = model.world.next(hp, zp[None])
             err = float(_latent_mse(model, hp, torch.as_tensor(s, dtype=torch.float32)[None]))
             if t == 0:
                 env_prior.append(err)
@@ -195,14 +197,16 @@ def skill_latent_errors(
             out[f"env_{kind}_moved"] = float(np.mean(got["moved"]))
         out["decoder_pos_error"] = float(np.mean(recon))
         # does D's error on a prior sample grow with its distance from the posterior skills?
-        err = np.asarray(kinds["prior"]["err"])
-        dist = prior_nn[: len(err)].numpy()
-        if len(err) >= 4:
+        errs = np.asarray(kinds["prior"]["err"])
+        nn_dist = prior_nn[: len(errs)].numpy()
+        if len(errs) >= 4:
             rank = lambda x: np.argsort(np.argsort(x))  # noqa: E731 - ranks for Spearman's rho
-            out["prior_error_distance_spearman"] = float(np.corrcoef(rank(dist), rank(err))[0, 1])
-            near = dist <= np.median(dist)
-            out["env_prior_near_rel"] = float(err[near].mean()) / max(target_var, 1e-12)
-            out["env_prior_far_rel"] = float(err[~near].mean()) / max(target_var, 1e-12)
+            out["prior_error_distance_spearman"] = float(
+                np.corrcoef(rank(nn_dist), rank(errs))[0, 1]
+            )
+            near = nn_dist <= np.median(nn_dist)
+            out["env_prior_near_rel"] = float(errs[near].mean()) / max(target_var, 1e-12)
+            out["env_prior_far_rel"] = float(errs[~near].mean()) / max(target_var, 1e-12)
     else:
         out["env"] = "skipped: this environment cannot be set to an offline state"
     return out

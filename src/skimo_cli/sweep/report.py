@@ -334,13 +334,13 @@ def curves(group: GroupData, series: str) -> list[tuple[float, float, float, int
     if not per_run:
         return []
     top = max(last for _, last, _ in per_run)
-    per_run = [(pts, top if done else last) for pts, last, done in per_run]
-    first = min(p[0][0] for p, _ in per_run)
+    ends = [(pts, top if done else last) for pts, last, done in per_run]
+    first = min(p[0][0] for p, _ in ends)
     n = GRID_POINTS
     grid = sorted(
         {first + (top - first) * i / (n - 1) for i in range(n)} if top > first else {float(top)}
     )
-    cols = [_step_values(p, grid, last) for p, last in per_run]
+    cols = [_step_values(p, grid, last) for p, last in ends]
     out = []
     for j, g in enumerate(grid):
         m, s, k = _mean_std([c[j] for c in cols])

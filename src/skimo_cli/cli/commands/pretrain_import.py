@@ -90,8 +90,8 @@ def sub_command(name: str) -> Any:
     if name not in _commands:
         from skimo_cli.cli.commands import pretrain_skills
 
-        func = {"import": import_, "export": pretrain_skills.export,
-                "shipped": pretrain_skills.shipped}[name]  # fmt: skip
+        func: Any = {"import": import_, "export": pretrain_skills.export,
+                     "shipped": pretrain_skills.shipped}[name]  # fmt: skip
         sub = typer.Typer(add_completion=False, pretty_exceptions_show_locals=False)
         sub.command(name)(func)
         _commands[name] = typer.main.get_command(sub)

@@ -40,7 +40,7 @@ class _Reached:
     def __init__(self, info: dict[str, Any]) -> None:
         at = info.get("at_goal")
         self.active = isinstance(at, dict)
-        self.initial = {k for k, v in at.items() if v} if self.active else set()
+        self.initial = {k for k, v in at.items() if v} if isinstance(at, dict) else set()
         self.order: list[str] = []
 
     def see(self, info: dict[str, Any]) -> None:
