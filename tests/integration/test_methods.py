@@ -99,3 +99,19 @@ def test_skimo_and_spirl_never_pick_each_others_pretraining(pre, tmp_path):
     res = runner.invoke(app, [*base[:1], *TINY, *base[1:]])
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["pretrained"].startswith(str(skimo))
+
+
+def test_spirl_with_its_original_open_loop_skills_end_to_end(tmp_path):
+    """`--set model.skill_decoder=open_loop`: SPiRL's original skills pre-train, train and
+    evaluate (a SPiRL pre-training of the other decoder is not picked by itself)."""
+    _fake_maze_data(tmp_path / "data")
+    open_loop = [*SPIRL, "--set", "model.skill_decoder=open_loop"]
+    pre = _pretrain(tmp_path, open_loop)
+    assert any(k.startswith("open_loop.") for k in load_checkpoint(pre)["state"]["model"])
+    args = ["train", *open_loop, *RL_TINY, "--set", "rl.planning_horizon=1", "--steps", "200",
+            "--runs-dir", str(tmp_path / "runs"), "--json"]  # fmt: skip
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    run = Path(json.loads(res.stdout)["runs"][0]["run"])
+    ev = runner.invoke(app, ["eval", str(run), "-n", "1", "--json"])
+    assert ev.exit_code == 0, ev.output

@@ -43,7 +43,7 @@ class _Agent:
     def choose_skill(self, obs, **kw):
         return torch.zeros(2), None, None
 
-    def act(self, obs, z):
+    def act(self, obs, z, step=0):
         return np.zeros(9, np.float32)
 
 

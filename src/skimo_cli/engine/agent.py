@@ -95,13 +95,13 @@ class SkiMoAgent:
         return z, mean, {**stats, "horizon": schedule.horizon}
 
     @torch.no_grad()
-    def act(self, obs: np.ndarray, z: torch.Tensor) -> np.ndarray:
-        """Primitive action a = tanh(mu_piL(E^L(s), z)) as float32 [action_dim]; for a flat
+    def act(self, obs: np.ndarray, z: torch.Tensor, step: int = 0) -> np.ndarray:
+        """Primitive action at step ``step`` of skill z, float32 [action_dim]: tanh(mu_piL(E^L(s),
+        z)), or the open-loop decoder's step (``model.skill_decoder: open_loop``); for a flat
         method (``model.low_level: primitive``) z itself, clipped to [-1, 1]."""
         if self.primitive:
             return z.clamp(-1.0, 1.0).cpu().numpy().astype(np.float32)
-        e = self.model.encode_ll(self._obs(obs)[None])
-        return self.model.ll_act(e, z[None])[0].cpu().numpy()
+        return self.model.skill_action(self._obs(obs)[None], z[None], step)[0].cpu().numpy()
 
     @torch.no_grad()
     def imagine(self, obs: np.ndarray, skills: torch.Tensor) -> np.ndarray:

@@ -55,9 +55,9 @@ def _latent_mse(model: SkiMoModel, h_pred: torch.Tensor, obs_next: torch.Tensor)
 def _run_skill(env: Any, model: SkiMoModel, obs: np.ndarray, z: torch.Tensor, big_h: int):
     """Decode skill ``z`` with pi^L for H env steps from ``obs``; the last obs and whether the
     episode ended (then fewer than H steps ran)."""
-    for _ in range(big_h):
+    for j in range(big_h):
         o = torch.as_tensor(np.asarray(obs, dtype=np.float32))[None]
-        action = model.ll_act(model.encode_ll(o), z[None])[0].numpy()
+        action = model.skill_action(o, z[None], j)[0].numpy()
         obs, _r, terminated, truncated, _info = env.step(action)
         if terminated or truncated:
             return obs, True

@@ -413,12 +413,12 @@ class DreamerAgent:
         return z[0], Carry(state, z), {}
 
     @torch.no_grad()
-    def act(self, obs: np.ndarray, z: Tensor) -> np.ndarray:
-        """The primitive action: z itself (flat Dreamer) or the frozen skill decoder's mode."""
+    def act(self, obs: np.ndarray, z: Tensor, step: int = 0) -> np.ndarray:
+        """The primitive action: z itself (flat Dreamer) or the frozen skill decoder's mode at
+        step ``step`` of the skill."""
         if self.primitive:
             return z.clamp(-1.0, 1.0).cpu().numpy().astype(np.float32)
-        e = self.model.encode_ll(self._obs(obs))
-        return self.model.ll_act(e, z[None])[0].cpu().numpy()
+        return self.model.skill_action(self._obs(obs), z[None], step)[0].cpu().numpy()
 
     @torch.no_grad()
     def dream(self, carry: Carry, steps: int, generator: torch.Generator) -> np.ndarray:

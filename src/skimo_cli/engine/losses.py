@@ -145,8 +145,10 @@ def pretrain_loss(
     # which reads only e_{tH}, E^L runs here on the N skill-start states only; L_BC below runs
     # E^L on the other steps and pi^L on all B*NH in one fused, chunked pass that reuses these
     # e_{tH} and returns their gradient here (fused_bc.py; same values as the plain graph).
+    open_loop = model.open_loop is not None  # SPiRL's original skills: no state in q or the decoder
     fuse_bc = (
-        isinstance(model.skill_encoder, SkillEncoderMLP)
+        not open_loop
+        and isinstance(model.skill_encoder, SkillEncoderMLP)
         and model.ll_encoder.mlp.activation == model.ll_policy.mlp.activation != "silu"
         and len(model.ll_policy.mlp.layers) >= 2
     )
@@ -156,7 +158,7 @@ def pretrain_loss(
         e = model.ll_encoder(s[:, : n * big_h]).reshape(b, n, big_h, -1)  # [B, N, H, d_h]
 
     # §2.2.2: q(z_t | a_{tH:tH+H}, e_{tH..}) for all B*N skills at once; z_t ~ q by rsample.
-    q = model.skill_posterior(acts, e)  # [B, N, Z]
+    q = model.skill_posterior(acts, torch.zeros_like(e) if open_loop else e)  # [B, N, Z]
     num_kl = mcfg.kl_samples if kl_estimator == "mc" else 0
     noise = standard_normal((1 + num_kl, *q.loc.shape), generator, q.loc)
     z = q.transform(noise[0])  # [B, N, Z]
@@ -198,6 +200,9 @@ def pretrain_loss(
             acts.reshape(b * n * big_h, a_dim),
             e0=e.reshape(b * n, -1),  # E^L(s_tH) from above: not recomputed, grads join there
         )
+    elif open_loop:  # the H actions decoded from z alone (model.skill_decoder: open_loop)
+        assert model.open_loop is not None
+        bc = (model.open_loop.act(z) - acts).square().mean()
     else:
         a_hat = model.ll_policy.forward_skills(e, z).mode  # [B, N, H, A]
         bc = (a_hat - acts).square().mean()

@@ -87,6 +87,7 @@ ARCHITECTURE_FIELDS = (
     "model.activation",
     "model.skill_encoder",
     "model.skill_encoder_hidden_dim",
+    "model.skill_decoder",
     "model.low_level_encoder",
     "model.mean_bound",
     "model.log_std_min",
@@ -95,7 +96,7 @@ ARCHITECTURE_FIELDS = (
 _MISSING = object()
 # Architecture fields added after checkpoints were first written: a checkpoint without one was
 # made with this value.
-ADDED_FIELD_DEFAULTS = {"model.dynamics": "skill"}
+ADDED_FIELD_DEFAULTS = {"model.dynamics": "skill", "model.skill_decoder": "closed_loop"}
 
 
 def _lookup(d: Any, dotted: str) -> Any:
@@ -225,6 +226,8 @@ class RLLearner:
         # Frozen in RL (§3.1): E^L (unless it is E_psi), pi^L, q, p_theta, O; the target.
         for module in (model.ll_policy, model.skill_encoder, model.prior, model.decoder):
             module.requires_grad_(False)
+        if model.open_loop is not None:
+            model.open_loop.requires_grad_(False)
         if not model.shared_ll_encoder:
             model.ll_encoder.requires_grad_(False)
         model.target.requires_grad_(False)

@@ -295,3 +295,42 @@ class SkillPrior(nn.Module):
     def forward(self, h: Tensor) -> TanhNormal:
         """h [..., d_h] -> TanhNormal [..., Z]."""
         return self.head(self.mlp(h))
+
+
+class OpenLoopDecoder(nn.Module):
+    """SPiRL's original skill decoder (Pertsch et al. 2020; ``model.skill_decoder: open_loop``):
+    the H actions of a skill from z alone, open loop. A 1-layer LSTM reads z at each of the H
+    steps; each output goes through Linear(hidden, 2A) and the Gaussian head. Acted with its
+    mode, like pi^L. Parameters from the explicit generator (U(+-1/sqrt(hidden)), as nn.LSTM)."""
+
+    def __init__(
+        self,
+        skill_dim: int,
+        action_dim: int,
+        horizon: int,
+        hidden_dim: int,
+        head: HeadSpec,
+        *,
+        generator: torch.Generator,
+    ) -> None:
+        super().__init__()
+        self.horizon = horizon
+        self.lstm = nn.LSTM(skill_dim, hidden_dim, batch_first=True)
+        bound = 1.0 / math.sqrt(hidden_dim)
+        with torch.no_grad():
+            for p in self.lstm.parameters():
+                p.copy_(torch.rand(p.shape, generator=generator) * 2 * bound - bound)
+        self.out = Linear(hidden_dim, 2 * action_dim, generator=generator)
+        self.head = head
+
+    def forward(self, z: Tensor) -> TanhNormal:
+        """z [..., Z] -> TanhNormal [..., H, A] over the skill's H actions."""
+        lead = z.shape[:-1]
+        x = z.reshape(-1, 1, z.shape[-1]).expand(-1, self.horizon, -1)
+        out, _ = self.lstm(x)  # [M, H, hidden]
+        raw = self.out(out)
+        return self.head(raw.reshape(*lead, self.horizon, raw.shape[-1]))
+
+    def act(self, z: Tensor) -> Tensor:
+        """The mode tanh(mu) of every step: z [..., Z] -> a [..., H, A]."""
+        return self(z).mode

@@ -46,6 +46,7 @@ from skimo_cli.engine.nets import MLP, Critic
 from skimo_cli.engine.skills import (
     HeadSpec,
     LowLevelPolicy,
+    OpenLoopDecoder,
     SkillEncoderLSTM,
     SkillEncoderMLP,
     SkillPrior,
@@ -227,6 +228,7 @@ class SkiMoModel(nn.Module):
         ll_encoder: StateEncoder | None,
         ll_policy: LowLevelPolicy,
         skill_encoder: SkillEncoderMLP | SkillEncoderLSTM,
+        open_loop: OpenLoopDecoder | None = None,
     ) -> None:
         super().__init__()
         self.config = config
@@ -242,6 +244,8 @@ class SkiMoModel(nn.Module):
         self.ll_encoder = world.encoder if ll_encoder is None else ll_encoder  # alias if shared
         self.ll_policy = ll_policy
         self.skill_encoder = skill_encoder
+        # model.skill_decoder open_loop (SPiRL's original skills): the actions come from z alone
+        self.open_loop = open_loop
         self.critic_on_observation = False  # True after install_observation_critic (SAC)
 
     def install_observation_critic(self, critic: Critic) -> None:
@@ -286,6 +290,13 @@ class SkiMoModel(nn.Module):
         """pi^L's mode tanh(mu): e [..., d_h], z [..., Z] -> a [..., A]."""
         return self.ll_policy.act(e, z)
 
+    def skill_action(self, obs: Tensor, z: Tensor, step: int) -> Tensor:
+        """The low-level action at step ``step`` (0..H-1) of skill z from raw ``obs`` [1, obs_dim]:
+        pi^L's mode on E^L(s) (closed loop), or the open-loop decoder's step ``step``: [1, A]."""
+        if self.open_loop is not None:
+            return self.open_loop.act(z)[:, step]
+        return self.ll_policy.act(self.encode_ll(obs), z)
+
     def decode(self, h: Tensor) -> tuple[Tensor, Tensor]:
         """O(h) -> (mean, std) over the preprocessed observation."""
         return self.decoder(h)
@@ -304,6 +315,8 @@ class SkiMoModel(nn.Module):
         ll: list[nn.Module] = [self.ll_policy, self.skill_encoder]
         if not self.shared_ll_encoder:
             ll.insert(0, self.ll_encoder)
+        if self.open_loop is not None:
+            ll.append(self.open_loop)
         return {
             "hl_model": list(self.world.parameters()),
             "decoder": list(self.decoder.parameters()),
@@ -356,7 +369,14 @@ def build_model(preset: Preset, *, seed: int | None = None) -> SkiMoModel:
         )
     else:
         skill_encoder = SkillEncoderLSTM(act, dh, z, m.skill_encoder_hidden_dim, head, generator=g)
-    return SkiMoModel(m, normalizer, world, decoder, prior, ll_encoder, ll_policy, skill_encoder)
+    open_loop = (
+        OpenLoopDecoder(z, act, m.skill_horizon, m.skill_encoder_hidden_dim, head, generator=g)
+        if m.skill_decoder == "open_loop"
+        else None
+    )  # drawn last: the closed-loop model's weights are the same with or without the field
+    return SkiMoModel(
+        m, normalizer, world, decoder, prior, ll_encoder, ll_policy, skill_encoder, open_loop
+    )
 
 
 OBSERVATION_CRITIC_SEED_OFFSET = 7919  # the SAC critic's generator: preset.seed + this

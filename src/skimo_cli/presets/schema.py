@@ -173,6 +173,14 @@ class ModelConfig(_Frozen):
         "itself, in [-1, 1] (needs skill_horizon 1 and skill_dim = env.action_dim); there is "
         "nothing to pre-train and downstream RL starts from freshly initialised networks.",
     )
+    skill_decoder: Literal["closed_loop", "open_loop"] = Field(
+        default="closed_loop",
+        description="How a skill becomes actions. 'closed_loop' (SkiMo; SkiLD's 'improved SPiRL', "
+        "which the SkiMo authors ran as SPiRL, docs/analysis/spirl_reference.md): pi^L(a | E^L(s), "
+        "z) at every step, with a skill encoder that sees the states. 'open_loop' (SPiRL's original, "
+        "Pertsch et al. 2020): an LSTM decodes the H actions from z alone and the skill encoder "
+        "reads the actions only (its state inputs are zeros).",
+    )
     dynamics: Literal["skill", "single_step"] = Field(
         default="skill",
         description="What one call of the dynamics network D predicts. 'skill' (SkiMo): the "

@@ -219,8 +219,8 @@ class TrainRun:
                 self.next_plan_log = self.env_step + rl.plan_log_every
             skill_reward = 0.0
             z_np = z.cpu().numpy()
-            for _ in range(big_h):
-                action = self.agent.act(obs, z)
+            for j in range(big_h):
+                action = self.agent.act(obs, z, j)
                 obs, reward, terminated, truncated, info = env.step(action)
                 done = bool(terminated or truncated)
                 skill_reward += float(reward)

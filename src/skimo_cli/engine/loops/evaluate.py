@@ -101,8 +101,8 @@ def run_episodes(
                 explore=sample_skills, generator=generator,
             )  # fmt: skip
             z_np = z.cpu().numpy()
-            for _ in range(big_h):
-                action = agent.act(obs, z)
+            for j in range(big_h):
+                action = agent.act(obs, z, j)
                 obs, reward, terminated, truncated, info = env.step(action)
                 ret += float(reward)
                 done = bool(terminated or truncated)
