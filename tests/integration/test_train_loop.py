@@ -69,6 +69,12 @@ def test_pretrain_train_eval(tmp_path, pretrained):
     assert {"episode", "update", "eval"} <= phases
     upd = next(m for m in lines if m["phase"] == "update")
     assert {"model/loss", "actor/loss", "alpha"} <= set(upd)
+    eps = [m for m in lines if m["phase"] == "episode"]
+    planned = [m for m in eps if m["step"] > 100]  # after warm-up: CEM plans, their value check
+    assert planned and all(
+        {"plan/predicted", "plan/realized", "plan/overestimate"} <= set(m) for m in planned
+    )
+    assert "plan/predicted" not in eps[0]  # the warm-up episode has no plans
     for mcap in sorted((tmp_path / "runs").rglob("train-*.mcap")):
         rep = check_mcap(mcap)
         assert rep["ok"], rep

@@ -244,3 +244,14 @@ def test_the_window_samplers_device_path_gives_the_host_windows():
     a = sampler.sample(12, np.random.default_rng(7))
     b = sampler.sample_torch(12, np.random.default_rng(7), "cpu", mirror=True)
     assert all(torch.equal(torch.from_numpy(a[k]), b[k]) for k in a)
+
+
+def test_plan_value_check_compares_the_plans_with_the_returns_that_followed():
+    from skimo_cli.engine.loops.downstream import plan_value_check
+
+    assert plan_value_check([], [1.0, 0.0], 0.9) == {}
+    out = plan_value_check([(0, torch.tensor(2.0)), (2, torch.tensor(1.0))], [0.0, 1.0, 1.0], 0.5)
+    # return-to-go: t0 = 0 + 0.5 * (1 + 0.5 * 1) = 0.75, t2 = 1
+    assert out["plan/predicted"] == 1.5
+    assert abs(out["plan/realized"] - 0.875) < 1e-12
+    assert abs(out["plan/overestimate"] - 0.625) < 1e-12

@@ -55,6 +55,27 @@ def episode_score(preset: Preset, ret: float, info: dict[str, Any]) -> float:
     return env_spec(preset).score_scale * ret
 
 
+def plan_value_check(
+    predicted: list[tuple[int, Any]], rewards: list[float], gamma: float
+) -> dict[str, float]:
+    """Does planning value what it gets? ``plan/predicted``: the mean over the episode's plans of
+    the elites' mean return G (sum_j gamma^j R + gamma^n Q, the model's estimate of the value of
+    the state under the plan); ``plan/realized``: the mean over the same high-level steps of the
+    discounted return-to-go that followed, sum_k gamma^(k-t) r_k (the episode's end is terminal,
+    as in the TD target); ``plan/overestimate`` their difference. Empty without plans (warm-up,
+    no CEM)."""
+    if not predicted:
+        return {}
+    to_go, g = np.zeros(len(rewards)), 0.0
+    for k in range(len(rewards) - 1, -1, -1):
+        g = rewards[k] + gamma * g
+        to_go[k] = g
+    steps = [t for t, _ in predicted]
+    pred = float(torch.stack([v for _, v in predicted]).float().mean())
+    real = float(to_go[steps].mean())
+    return {"plan/predicted": pred, "plan/realized": real, "plan/overestimate": pred - real}
+
+
 class TrainRun:
     """State of one downstream run (fresh or resumed) in the run directory ``run``."""
 
@@ -198,7 +219,11 @@ class TrainRun:
         env, rl, big_h = self.env, self.rl, self.preset.model.skill_horizon
         obs = self._reset(env, None if self.env_seeded else self.seed)
         self.env_seeded = True
-        hl_obs, hl_skills, hl_rewards, hl_dones = [obs.astype(np.float32)], [], [], []
+        hl_obs = [obs.astype(np.float32)]
+        hl_skills: list[np.ndarray] = []
+        hl_rewards: list[float] = []
+        hl_dones: list[float] = []
+        predicted: list[tuple[int, Any]] = []  # (HL step, the plan's elite return mean), CEM only
         path = [obs[:2].copy()]
         prev_mean = None
         recurrent = getattr(self.agent, "recurrent", False)  # Dreamer carries its RSSM state
@@ -211,6 +236,8 @@ class TrainRun:
                 prev_mean=prev_mean if (self.preset.cem.warm_start or recurrent) else None,
                 explore=True, generator=self.act_gen,
             )  # fmt: skip
+            if "elite_return_mean" in stats:  # read at the episode's end (no sync here)
+                predicted.append((len(hl_skills), stats["elite_return_mean"]))
             if plan_logged and mcap is not None and stats:
                 self._log_plan(mcap, obs, stats)
                 self.next_plan_log = self.env_step + rl.plan_log_every
@@ -264,7 +291,7 @@ class TrainRun:
         self.recent_scores = (self.recent_scores + [score])[-20:]
         record = {"step": self.env_step, "phase": "episode", "episode": self.episodes, "return": ret,
                   "score": score, "length": t, "success": bool(info.get("success", False)),
-                  **subtask_flags(info)}  # fmt: skip
+                  **subtask_flags(info), **plan_value_check(predicted, hl_rewards, rl.gamma)}  # fmt: skip
         if metrics is not None:
             metrics.write(record)
         if mcap is not None and self.preset.env.kind == "maze":
