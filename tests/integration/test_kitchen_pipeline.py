@@ -86,6 +86,9 @@ def test_train_then_eval_on_kitchen(roots, pretrained):
     for m in episodes:
         assert {k for k in m if k.startswith("subtask/")} == names
         assert sum(m[k] for k in names) == m["return"]  # one reward per subtask credited
+        # training episodes count the subtasks reached in any order too
+        assert m["reached_count"] == len(m["reached"]) and set(m["reached"]) <= set(SUBTASK_NAMES)
+        assert {n for n in SUBTASK_NAMES if m[f"subtask/{n}"]} <= set(m["reached"])
     for mcap in (roots / "runs").rglob("train-*.mcap"):
         assert check_mcap(mcap)["ok"]
         # the log clock is the Kitchen control period (0.08 s per env step), not Maze's 0.01 s

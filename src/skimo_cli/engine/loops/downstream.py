@@ -30,7 +30,7 @@ import torch
 from skimo_cli.engine.checkpoint import load_for_resume, save_checkpoint
 from skimo_cli.engine.device import restore_generator
 from skimo_cli.engine.learner import MetricSums
-from skimo_cli.engine.loops.evaluate import subtask_flags
+from skimo_cli.engine.loops.evaluate import Reached, subtask_flags
 from skimo_cli.engine.loops.hooks import TrainHooks
 from skimo_cli.engine.methods import build_agent, build_learner
 from skimo_cli.engine.replay import EpisodeReplay, rng_from_state, rng_state
@@ -202,7 +202,8 @@ class TrainRun:
 
     # -- episodes ------------------------------------------------------------------------------
     def _reset(self, env: Any, seed: int | None) -> np.ndarray:
-        obs, _info = env.reset(seed=seed)
+        obs, info = env.reset(seed=seed)
+        self._reach = Reached(info)  # Kitchen: the subtasks brought to their goal in any order
         return obs
 
     def run_episode(
@@ -251,6 +252,7 @@ class TrainRun:
                 obs, reward, terminated, truncated, info = env.step(action)
                 done = bool(terminated or truncated)
                 skill_reward += float(reward)
+                self._reach.see(info)
                 if mcap is not None and rl.log_env_steps:
                     mcap.log(
                         "/train/step",
@@ -291,7 +293,8 @@ class TrainRun:
         self.recent_scores = (self.recent_scores + [score])[-20:]
         record = {"step": self.env_step, "phase": "episode", "episode": self.episodes, "return": ret,
                   "score": score, "length": t, "success": bool(info.get("success", False)),
-                  **subtask_flags(info), **plan_value_check(predicted, hl_rewards, rl.gamma)}  # fmt: skip
+                  **subtask_flags(info), **self._reach.record(),
+                  **plan_value_check(predicted, hl_rewards, rl.gamma)}  # fmt: skip
         if metrics is not None:
             metrics.write(record)
         if mcap is not None and self.preset.env.kind == "maze":

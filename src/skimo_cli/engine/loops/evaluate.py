@@ -32,7 +32,7 @@ def subtask_flags(info: dict[str, Any]) -> dict[str, int]:
     return {f"subtask/{name}": int(bool(v)) for name, v in flags.items()}
 
 
-class _Reached:
+class Reached:
     """Subtasks an episode brings to their goal in *any* order (Kitchen's ``info["at_goal"]``),
     beside the in-order credit of ``info["subtasks"]``: which, in the order first reached, and
     so the first one. Subtasks already at their goal at reset are not counted."""
@@ -93,7 +93,7 @@ def run_episodes(
         obs, info = env.reset(seed=seed + i)
         done, ret, t, prev_mean = False, 0.0, 0, None
         d_min = info.get("distance")
-        reach = _Reached(info)
+        reach = Reached(info)
         while not done:
             z, prev_mean, _ = agent.choose_skill(
                 obs, env_step=0 if sample_skills else preset.rl.warmup_steps,
