@@ -145,3 +145,16 @@ def test_window_table_per_seed_means_over_seeds_and_evaluations():
     assert math.isnan(first["eval_mean"])  # no evaluation ended before 25,000
     assert second["per_seed"] == "1.00 / 0.50" and math.isclose(second["eval_mean"], 0.5)
     assert third["seeds"] == 0 and third["eval_mean"] == 1.0  # an evaluation only
+
+
+def test_labels_ignore_fields_added_since_a_run_was_made():
+    """A run written before a schema field existed (its config lacks it) is not labelled by it."""
+    from skimo_cli.presets import load_preset, preset_to_dict
+    from skimo_cli.sweep.report import group_labels
+
+    new = preset_to_dict(load_preset("maze", ["debug"], ["rl.batch_size=64"]))
+    old = preset_to_dict(load_preset("maze", ["debug"], []))
+    del old["dreamer"]  # the section added later
+    del old["rl"]["algorithm"]
+    labels = group_labels([old, new])
+    assert labels == ["rl.batch_size=16", "rl.batch_size=64"]

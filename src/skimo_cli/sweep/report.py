@@ -158,6 +158,19 @@ def _same(a: Any, b: Any) -> bool:
     return json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str)
 
 
+def _complete(preset: dict[str, Any]) -> dict[str, Any]:
+    """A run's preset with the fields added to the schema since it was written at their
+    defaults (what the run was made with), so they do not read as differences between runs;
+    the preset as it is when it no longer validates."""
+    from skimo_cli.errors import SkimoError
+    from skimo_cli.presets import preset_from_dict
+
+    try:
+        return preset_from_dict(preset).model_dump(mode="json")
+    except (SkimoError, ValueError, TypeError):
+        return preset
+
+
 def _resolved(preset: dict[str, Any]) -> dict[str, Any] | None:
     """The flat preset a run's base preset and overlays give without any --set (None when they
     no longer resolve, e.g. an overlay renamed since)."""
@@ -208,7 +221,7 @@ def group_labels(presets: list[dict[str, Any]]) -> list[str]:
     ("rl.planning_horizon=2", as ablate's cells), several by their shortest unambiguous dotted
     suffixes ("goal=[18, 18], alpha=0.1").
     """
-    flats = [_flatten(p) for p in presets]
+    flats = [_flatten(_complete(p)) for p in presets]
     keys = sorted({k for f in flats for k in f})
     varying = [
         k
@@ -537,7 +550,10 @@ def curves_figure(
                             [a + b for a, b in zip(m, s, strict=True)], color=color, alpha=0.15)  # fmt: skip
         ax.grid(visible=True, which="major", color="lightgray", linestyle="--")
         ax.set_xlabel(xlabel, fontsize=11)
-        ax.set_ylabel("Average success" if metric == "success" else "Average subtasks", fontsize=11)
+        ylabel = {"success": "Average success", "return": "Average return"}.get(
+            metric, "Average subtasks"
+        )
+        ax.set_ylabel(ylabel, fontsize=11)
         if metric == "success":
             ax.set_ylim(-0.02, 1.02)
         ax.set_title(panel_title, fontsize=10)
