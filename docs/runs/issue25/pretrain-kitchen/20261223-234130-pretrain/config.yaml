@@ -43,7 +43,7 @@ model:
 pretrain:
   batch_size: 512
   minibatches_per_step: 5
-  steps: 200000
+  steps: 4000
   num_skills: 3
   lr: 0.001
   separate_lr: 0.001
@@ -89,6 +89,8 @@ rl:
   freeze_model: false
   use_cem: true
   sac: false
+  sac_critic_hidden_dim: null
+  sac_critic_layers: null
   warmup_update_burst: true
   refit_obs_decoder: true
   total_steps: 2000000
