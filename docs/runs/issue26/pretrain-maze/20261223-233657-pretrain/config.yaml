@@ -43,7 +43,7 @@ model:
 pretrain:
   batch_size: 512
   minibatches_per_step: 5
-  steps: 200000
+  steps: 4000
   num_skills: 10
   lr: 0.001
   separate_lr: 0.001
@@ -62,6 +62,7 @@ pretrain:
   log_every: 10
   val_every: 100
   checkpoint_every: 50
+  checkpoint_minutes: 10.0
   log_windows: 4
 rl:
   model_lr: 0.001
@@ -88,12 +89,15 @@ rl:
   freeze_model: false
   use_cem: true
   sac: false
+  sac_critic_hidden_dim: null
+  sac_critic_layers: null
   warmup_update_burst: true
   refit_obs_decoder: true
   total_steps: 2000000
   eval_every: 5000
   eval_episodes: 1
   checkpoint_every: 50000
+  checkpoint_minutes: 10.0
   plan_log_every: 10000
   log_env_steps: true
   log_rotate_steps: 250000
