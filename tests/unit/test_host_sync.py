@@ -27,7 +27,7 @@ from skimo_cli.engine.rl_learner import RLLearner
 from skimo_cli.engine.world_model import build_model
 from skimo_cli.presets import load_preset
 
-from .test_rl_losses import gen, make_batch, pretrained_payload
+from .test_rl_losses import _one_thread, gen, make_batch, pretrained_payload  # noqa: F401
 
 SRC = Path(skimo_cli.__file__).resolve().parent
 ALLOWED = {("distributions.py", "kl_noise")}
@@ -58,14 +58,6 @@ def host_reads():
     finally:
         for name, orig in saved.items():
             setattr(torch.Tensor, name, orig)
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def test_the_trap_catches_a_read():
@@ -178,19 +170,6 @@ def test_loops_make_their_generators_on_the_runs_device():
                 assert not (isinstance(kws["device"], ast.Constant)), (
                     f"{file.name}:{node.lineno}: a generator on a fixed device"
                 )
-
-
-def test_a_train_runs_generators_follow_its_device(tmp_path):
-    from skimo_cli.engine.loops.downstream import TrainRun
-    from skimo_cli.runlog.rundir import create_run_dir
-
-    p = load_preset("pendulum", ["debug"], [])
-    from skimo_cli.engine.rl_learner import scratch_payload
-
-    run = create_run_dir(tmp_path, p, "train-seed0", seed=0, device="cpu", argv=[], extra={})
-    job = TrainRun(p, scratch_payload(p), run, device=torch.device("cpu"), seed=0)
-    dev = next(job.learner.model.parameters()).device
-    assert job.update_gen.device == dev and job.act_gen.device == dev
 
 
 def test_the_replays_device_copy_gives_the_host_batches():

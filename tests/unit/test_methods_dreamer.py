@@ -12,18 +12,10 @@ from skimo_cli.engine import dreamer as D
 from skimo_cli.engine.rl_learner import scratch_payload
 from skimo_cli.presets import load_preset
 
-from .test_rl_losses import gen, make_batch, pretrained_payload
+from .test_rl_losses import _one_thread, gen, make_batch, pretrained_payload  # noqa: F401
 
 SMALL = ["dreamer.deter_dim=16", "dreamer.stoch_dim=4", "dreamer.units=16", "dreamer.embed_dim=8",
          "dreamer.encoder_hidden=16", "dreamer.imagine_horizon=4", "dreamer.sequence_length=5"]  # fmt: skip
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def flat(*sets):

@@ -18,15 +18,14 @@ from skimo_cli.engine.world_model import build_model
 from skimo_cli.errors import PresetError
 from skimo_cli.presets import load_preset
 
-from .test_rl_losses import gen, loose_nets, make_batch, pretrained_payload, reached
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+from .test_rl_losses import (  # noqa: F401 (_one_thread: the autouse fixture)
+    _one_thread,
+    gen,
+    loose_nets,
+    make_batch,
+    pretrained_payload,
+    reached,
+)
 
 
 def pendulum(*sets: str):

@@ -177,7 +177,6 @@ def scratch_payload(preset: Preset) -> dict[str, Any]:
     return {
         "kind": "pretrain",
         "path": "",
-        "scratch": True,
         "preset": preset.model_dump(mode="json"),
         "state": {"model": build_model(preset).state_dict()},
     }
