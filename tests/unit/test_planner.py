@@ -428,3 +428,27 @@ def test_from_model_falls_back_to_plain_for_silu():
     h0 = model.encode(torch.tensor([5.0, 5.0, 0.0, 0.0])).detach()
     skill, _, _ = _plan_all(fns, h0, preset.cem, seed=0)
     assert torch.isfinite(skill).all()
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_policy_only_planning_picks_the_best_policy_sequence(debug_model, fused):
+    """cem.num_samples 0: the candidates are the N_pi policy sequences; with one elite and
+    'elite' selection the evaluation skill is the first skill of the sequence of highest G,
+    recomputed here through the plain callables from the same generator state."""
+    preset, model, h0 = debug_model
+    cfg = preset.cem.model_copy(
+        update={"num_samples": 0, "num_policy_trajs": 7, "num_elites": 1,
+                "action_selection": "elite", "eval_selection": "elite"}  # fmt: skip
+    )
+    fns = P.PlannerModel.from_model(model, model.prior, fused=fused)
+    sched = P.PlanSchedule(horizon=2, std_bound=0.5)
+    skill, mean, stats = P.cem_plan(fns, h0, None, sched, cfg, 0.99, gen(3), explore=False)
+    plain = P.PlannerModel.from_model(model, model.prior, fused=False)
+    ev = P._PlainEvaluator(plain, h0, 2, 0, 7, 0.99)
+    g = gen(3)
+    seqs = ev.policy_rollouts(g)  # [n, Z, 7]
+    best = int(ev.returns(seqs, g).argmax())
+    assert torch.allclose(skill, seqs[0, :, best].clamp(-cfg.clamp, cfg.clamp))
+    assert torch.allclose(mean, (1 - cfg.momentum) * seqs[:, :, best])  # mu^0 = 0, momentum
+    with pytest.raises(ValueError, match="nothing to plan over"):
+        CEMConfig(**{**cfg.model_dump(), "num_policy_trajs": 0})

@@ -323,7 +323,7 @@ def cem_plan(
 
     heads = getattr(model_fns, "fused", None)
     evaluator: _Evaluator
-    if heads is not None:
+    if heads is not None and s > 0:
         evaluator = _FusedEvaluator.for_plan(heads, h0, n, s, p, gamma)
     else:
         evaluator = _PlainEvaluator(model_fns, h0, n, s, p, gamma)
@@ -340,7 +340,8 @@ def cem_plan(
 
     # Step 4 (Algorithm 2 lines 2-7).
     gauss = actions[:, :, :s]
-    for _ in range(cfg.iterations):
+    # num_samples 0: the candidates are the fixed policy sequences, so one refit says it all
+    for _ in range(cfg.iterations if s else 1):
         eps = standard_normal((n, z_dim, s), generator, h0)  # line 3: N(mu, sigma^2)
         torch.addcmul(mean[..., None], std[..., None], eps, out=gauss).clamp_(-clamp, clamp)
         returns = evaluator.returns(actions, generator)  # line 5, §4.4b

@@ -593,7 +593,11 @@ class CEMConfig(_Frozen):
 
     iterations: int = Field(default=6, gt=0, description="Table 2 'CEM iteration (N_CEM)'.")
     num_samples: int = Field(
-        default=512, gt=0, description="Table 2 '# Sampled trajectories (N_sampled)'."
+        default=512,
+        ge=0,
+        description="Table 2 '# Sampled trajectories (N_sampled)'. 0 (an experiment, no source "
+        "states it): plan over the N_pi policy trajectories only, which keeps every candidate "
+        "inside the task policy's support (one refit, the elites drawn from those).",
     )
     num_policy_trajs: int = Field(
         default=25, ge=0, description="Table 2 '# Policy trajectories (N_pi)'."
@@ -665,6 +669,8 @@ class CEMConfig(_Frozen):
     @model_validator(mode="after")
     def _check(self) -> CEMConfig:
         total = self.num_samples + self.num_policy_trajs
+        if total == 0:
+            raise ValueError("num_samples + num_policy_trajs must be > 0 (nothing to plan over)")
         if self.num_elites > total:
             raise ValueError(
                 f"num_elites ({self.num_elites}) must be <= num_samples + num_policy_trajs ({total})"
