@@ -10,7 +10,9 @@ under the task policy (before the tanh; about 1 for their own samples), the shar
 dimensions at the clamp (|z| > 0.99), and the spread of the elites' planned returns (top minus
 64th), the best planned return G_max beside the discounted return that followed (per skill,
 the planner's gamma; mean over plans, the others are medians), and the one-skill reward R and
-critic min Q at the state for the chosen skill and for 64 samples of the task policy (mean). Grouped by subtasks done so far: a chosen skill with a z-score far above 1 is one the
+critic min Q at the state for the chosen skill and for 64 samples of the task policy (mean), and
+how often a subtask already credited is no longer at its goal when the plan is made ("undone":
+the state then looks like one where its reward is still ahead, which it is not). Grouped by subtasks done so far: a chosen skill with a z-score far above 1 is one the
 prior would not propose (the low-level policy saw few like it); a spread near 0 is a plan whose
 model values all candidates alike.
 
@@ -57,6 +59,13 @@ def done_in_order(info: dict) -> int:
     return sum(bool(v) for v in (info.get("subtasks") or {}).values())
 
 
+def undone(info: dict) -> float:
+    """1 when a subtask already credited in order is no longer at its goal (the door swung back,
+    the kettle moved off): the reward of doing it again is 0, but the state looks as before."""
+    at, credited = info.get("at_goal") or {}, info.get("subtasks") or {}
+    return float(any(v and not at.get(k, True) for k, v in credited.items()))
+
+
 def measure(target: str, episodes: int, seed: int) -> dict:
     learner, ck, preset = load(target)
     agent = build_agent(learner, preset, torch.device("cpu"))
@@ -94,7 +103,7 @@ def measure(target: str, episodes: int, seed: int) -> dict:
                 r_pol = float(pm.reward(hp, zp).mean()) if pm else float("nan")
             er = stats.get("elite_returns")
             spread = float(er[0] - er[-1]) if er is not None else float("nan")
-            episode.append((k, {"z2_prior": lp_prior, "z2_policy": lp_pi, "saturated": near,
+            episode.append((k, {"z2_prior": lp_prior, "z2_policy": lp_pi, "saturated": near, "undone": undone(info),
                             "R_chosen": r_chosen, "Q_chosen": q_chosen, "R_policy": r_pol, "Q_policy": q_pol,
                             "spread": spread,
                             "return_max": float(stats["return_max"]) if stats else float("nan")}))  # fmt: skip
@@ -121,8 +130,9 @@ def measure(target: str, episodes: int, seed: int) -> dict:
         r = rows[k]
         out["by_done"][k] = {
             "plans": len(r),
-            **{f: float(np.median([x[f] for x in r])) for f in r[0] if f != 'realised'},
+            **{f: float(np.median([x[f] for x in r])) for f in r[0] if f not in ('realised', 'undone')},
             "realised": float(np.mean([x['realised'] for x in r])),
+            "undone": float(np.mean([x['undone'] for x in r])),
         }
     return out
 
@@ -139,11 +149,11 @@ def main() -> None:
     for r in res:
         print(f"{r['checkpoint']} (step {r['step']}): {r['score_mean']:.2f} subtasks per episode")
         print("  done  plans  z2 under prior  z2 under policy  saturated dims  spread  G_max  realised"
-              "  R(chosen)  Q(chosen)  R(policy)  Q(policy)")
+              "  R(chosen)  Q(chosen)  R(policy)  Q(policy)  undone")
         for k, v in r["by_done"].items():
             print(f"  {k:>4}  {v['plans']:>5}  {v['z2_prior']:>14.1f}  {v['z2_policy']:>15.1f}"
                   f"  {v['saturated']:>14.2f}  {v['spread']:>6.3f}  {v['return_max']:>5.2f}  {v['realised']:>8.2f}"
-                  f"  {v['R_chosen']:>9.2f}  {v['Q_chosen']:>9.2f}  {v['R_policy']:>9.2f}  {v['Q_policy']:>9.2f}")  # fmt: skip
+                  f"  {v['R_chosen']:>9.2f}  {v['Q_chosen']:>9.2f}  {v['R_policy']:>9.2f}  {v['Q_policy']:>9.2f}  {v['undone']:>6.2f}")  # fmt: skip
     if a.json:
         a.json.write_text(json.dumps(res, indent=1))
 

@@ -104,6 +104,8 @@ def eval_(
         con.print(
             f"subtasks: {report['score_mean']:.2f} credited in order, {report['reached_mean']:.2f} "
             f"reached in any order per episode; reached: {top or 'none'}; first: {first}"
+            + (f"; a credited subtask left its goal again in {report['undone_rate']:.0%} of "
+               "episodes" if report.get("undone_rate") else "")
         )  # fmt: skip
     if "distance_min_mean" in report:
         cov = report.get("coverage")

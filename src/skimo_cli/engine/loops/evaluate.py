@@ -35,20 +35,29 @@ def subtask_flags(info: dict[str, Any]) -> dict[str, int]:
 class Reached:
     """Subtasks an episode brings to their goal in *any* order (Kitchen's ``info["at_goal"]``),
     beside the in-order credit of ``info["subtasks"]``: which, in the order first reached, and
-    so the first one. Subtasks already at their goal at reset are not counted."""
+    so the first one. Subtasks already at their goal at reset are not counted.
+
+    ``undone``: subtasks that left their goal again after the reward credited them (a door that
+    swung back): the observation then looks as before the subtask, but doing it again pays
+    nothing, since the credit is not part of the observation (issue 25's planner diagnosis)."""
 
     def __init__(self, info: dict[str, Any]) -> None:
         at = info.get("at_goal")
         self.active = isinstance(at, dict)
         self.initial = {k for k, v in at.items() if v} if isinstance(at, dict) else set()
         self.order: list[str] = []
+        self.undone: list[str] = []
 
     def see(self, info: dict[str, Any]) -> None:
         if not self.active:
             return
-        for name, v in info.get("at_goal", {}).items():
+        at = info.get("at_goal", {})
+        for name, v in at.items():
             if v and name not in self.initial and name not in self.order:
                 self.order.append(name)
+        for name, credited in (info.get("subtasks") or {}).items():
+            if credited and not at.get(name, True) and name not in self.undone:
+                self.undone.append(name)
 
     def record(self) -> dict[str, Any]:
         if not self.active:
@@ -57,6 +66,8 @@ class Reached:
             "reached": list(self.order),
             "reached_count": len(self.order),
             "first_reached": self.order[0] if self.order else None,
+            "undone": list(self.undone),
+            "undone_count": len(self.undone),
         }
 
 
@@ -136,8 +147,9 @@ def run_episodes(
 def subtask_summary(results: list[dict[str, Any]]) -> dict[str, Any]:
     """Over episodes with subtasks: each subtask's in-order credit rate (``subtask_rates``)
     and, where reported, its any-order rate (``reached_rates``), the mean number reached in
-    any order and how often each subtask was the first one reached (``first_reached``,
-    ``none`` for episodes that reached none)."""
+    any order, how often each subtask was the first one reached (``first_reached``,
+    ``none`` for episodes that reached none) and the share of episodes in which a credited
+    subtask left its goal again (``undone_rate``)."""
     if not results:
         return {}
     out: dict[str, Any] = {}
@@ -157,6 +169,8 @@ def subtask_summary(results: list[dict[str, Any]]) -> dict[str, Any]:
             key = r["first_reached"] or "none"
             first[key] = first.get(key, 0) + 1
         out["first_reached"] = dict(sorted(first.items(), key=lambda kv: -kv[1]))
+    if all("undone" in r for r in results):
+        out["undone_rate"] = float(np.mean([r["undone_count"] > 0 for r in results]))
     return out
 
 
