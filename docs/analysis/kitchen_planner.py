@@ -130,9 +130,13 @@ def measure(target: str, episodes: int, seed: int) -> dict:
         r = rows[k]
         out["by_done"][k] = {
             "plans": len(r),
-            **{f: float(np.median([x[f] for x in r])) for f in r[0] if f not in ('realised', 'undone')},
-            "realised": float(np.mean([x['realised'] for x in r])),
-            "undone": float(np.mean([x['undone'] for x in r])),
+            **{
+                f: float(np.median([x[f] for x in r]))
+                for f in r[0]
+                if f not in ("realised", "undone")
+            },
+            "realised": float(np.mean([x["realised"] for x in r])),
+            "undone": float(np.mean([x["undone"] for x in r])),
         }
     return out
 
@@ -148,8 +152,10 @@ def main() -> None:
     res = [measure(t, a.episodes, a.seed) for t in a.targets]
     for r in res:
         print(f"{r['checkpoint']} (step {r['step']}): {r['score_mean']:.2f} subtasks per episode")
-        print("  done  plans  z2 under prior  z2 under policy  saturated dims  spread  G_max  realised"
-              "  R(chosen)  Q(chosen)  R(policy)  Q(policy)  undone")
+        print(
+            "  done  plans  z2 under prior  z2 under policy  saturated dims  spread  G_max  realised"
+            "  R(chosen)  Q(chosen)  R(policy)  Q(policy)  undone"
+        )
         for k, v in r["by_done"].items():
             print(f"  {k:>4}  {v['plans']:>5}  {v['z2_prior']:>14.1f}  {v['z2_policy']:>15.1f}"
                   f"  {v['saturated']:>14.2f}  {v['spread']:>6.3f}  {v['return_max']:>5.2f}  {v['realised']:>8.2f}"

@@ -115,3 +115,22 @@ def test_spirl_with_its_original_open_loop_skills_end_to_end(tmp_path):
     run = Path(json.loads(res.stdout)["runs"][0]["run"])
     ev = runner.invoke(app, ["eval", str(run), "-n", "1", "--json"])
     assert ev.exit_code == 0, ev.output
+
+
+def test_policy_plan_overlay_plans_over_the_policy_only(pre, tmp_path):
+    """`--preset policy_plan` (an experiment of issue 25): the run plans (plan diagnostics in
+    its episodes) with no Gaussian candidates, and evaluates."""
+    root, _spirl, skimo = pre
+    pairs = zip(RL_TINY[::2], RL_TINY[1::2], strict=True)
+    rl = [x for flag, val in pairs if not val.startswith("cem.num") for x in (flag, val)]
+    args = ["train", *TINY, "--preset", "policy_plan", *rl, "--pretrained", str(skimo),
+            "--steps", "300", "--runs-dir", str(tmp_path / "runs"), "--json"]  # fmt: skip
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    run = Path(json.loads(res.stdout)["runs"][0]["run"])
+    config = (run / "config.yaml").read_text()
+    assert "num_samples: 0" in config and "num_policy_trajs: 25" in config
+    eps = [m for m in read_metrics(run) if m["phase"] == "episode" and m["step"] > 100]
+    assert eps and all("plan/predicted" in m for m in eps)
+    ev = runner.invoke(app, ["eval", str(run), "-n", "1", "--json"])
+    assert ev.exit_code == 0, ev.output

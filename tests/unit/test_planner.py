@@ -437,8 +437,13 @@ def test_policy_only_planning_picks_the_best_policy_sequence(debug_model, fused)
     recomputed here through the plain callables from the same generator state."""
     preset, model, h0 = debug_model
     cfg = preset.cem.model_copy(
-        update={"num_samples": 0, "num_policy_trajs": 7, "num_elites": 1,
-                "action_selection": "elite", "eval_selection": "elite"}  # fmt: skip
+        update={
+            "num_samples": 0,
+            "num_policy_trajs": 7,
+            "num_elites": 1,
+            "action_selection": "elite",
+            "eval_selection": "elite",
+        }  # fmt: skip
     )
     fns = P.PlannerModel.from_model(model, model.prior, fused=fused)
     sched = P.PlanSchedule(horizon=2, std_bound=0.5)
