@@ -158,3 +158,44 @@ def test_labels_ignore_fields_added_since_a_run_was_made():
     del old["rl"]["algorithm"]
     labels = group_labels([old, new])
     assert labels == ["rl.batch_size=16", "rl.batch_size=64"]
+
+
+def test_labels_name_only_what_sets_a_run_apart_and_its_pretraining():
+    """Kitchen's study beside its experiments (issue 25): each experiment by what it changed,
+    the default runs by the preset alone; runs from other pre-trainings are other settings."""
+    from skimo_cli.sweep.report import group_labels
+
+    def kitchen(*sets):
+        from skimo_cli.presets import load_preset
+
+        return load_preset("kitchen", [], list(sets)).model_dump(mode="json")
+
+    presets = [
+        kitchen(), kitchen(),  # two seeds of the default
+        kitchen("cem.min_std=0.1"),
+        kitchen("rl.use_cem=false"),
+        kitchen("cem.action_selection=elite", "cem.init_std=2", "cem.warm_start=true"),
+    ]  # fmt: skip
+    assert group_labels(presets) == [
+        "kitchen",
+        "kitchen",
+        "min_std=0.1",
+        "use_cem=false",
+        "action_selection=elite, init_std=2, warm_start=true",
+    ]
+    a = ("sha-a", "/r/kitchen/20261223-pretrain/checkpoints/step_000004000.pt")
+    b = ("sha-b", "/r/kitchen/20261223-pretrain/checkpoints/step_000001000.pt")
+    c = ("sha-c", "/other/20261224-pretrain/checkpoints/step_000004000.pt")
+    labels = group_labels([kitchen(), kitchen(), kitchen()], [a, a, b])
+    assert labels == ["pretrained=step_000004000"] * 2 + ["pretrained=step_000001000"]
+    labels = group_labels([kitchen(), kitchen(), kitchen()], [a, c, b])
+    assert labels == [
+        "pretrained=20261223-pretrain/checkpoints/step_000004000",
+        "pretrained=20261224-pretrain/checkpoints/step_000004000",
+        "pretrained=step_000001000",
+    ]
+    # one pre-training for all: not mentioned
+    assert group_labels([kitchen(), kitchen("rl.use_cem=false")], [a, a]) == [
+        "rl.use_cem=true",
+        "rl.use_cem=false",
+    ]

@@ -50,6 +50,8 @@ class RunData:
     episodes: list[tuple[int, float]]  # (env step at the episode end, score)
     evals: list[tuple[int, float]]
     summary: dict[str, Any] | None
+    # the pre-training the run started from: (its content's sha256 or path, its path), or None
+    pretrained: tuple[str, str] | None = None
 
     @property
     def last_step(self) -> int:
@@ -114,7 +116,17 @@ def load_run(path: Path) -> RunData:
             episodes.append((int(rec["step"]), float(rec["score"])))
         elif rec.get("phase") == "eval" and isinstance(rec.get("eval/score"), (int, float)):
             evals.append((int(rec["step"]), float(rec["eval/score"])))
-    return RunData(path, preset, int(preset.get("seed", 0)), episodes, evals, summary)
+    pretrained = None
+    try:
+        manifest = json.loads((path / "manifest.json").read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        manifest = {}
+    ck = manifest.get("pretrained_checkpoint")
+    if isinstance(ck, dict) and ck.get("path"):
+        pretrained = (str(ck.get("sha256") or ck["path"]), str(ck["path"]))
+    elif isinstance(manifest.get("pretrained"), str):
+        pretrained = (manifest["pretrained"], manifest["pretrained"])
+    return RunData(path, preset, int(preset.get("seed", 0)), episodes, evals, summary, pretrained)
 
 
 def _best_run(runs: list[Path]) -> Path:
@@ -210,18 +222,48 @@ CADENCE_FIELDS = frozenset(
 )  # fmt: skip
 
 
-def group_labels(presets: list[dict[str, Any]]) -> list[str]:
+def _pretrained_names(paths: list[str]) -> list[str]:
+    """Each pre-training path by its shortest trailing part no other path shares, without the
+    checkpoint suffix ("step_000004000", "20261223-pretrain/step_000004000")."""
+    parts = [Path(p).with_suffix("").parts for p in paths]
+    out = []
+    for mine in parts:
+        for n in range(1, len(mine) + 1):
+            tail = mine[-n:]
+            if all(o[-n:] != tail or o == mine for o in parts):
+                out.append("/".join(tail))
+                break
+        else:
+            out.append("/".join(mine))
+    return out
+
+
+def group_labels(
+    presets: list[dict[str, Any]], pretrained: list[tuple[str, str] | None] | None = None
+) -> list[str]:
     """One label per run naming only what differs between the runs (seed aside).
 
     When the runs were made with different base presets or overlays, those name them
     ("kitchen", "maze_near + paper_literal"; a base or overlays every run shares are left
     out), and a differing field is added to a run's label only where its value is not the one
-    the run's own presets give (a --set, or a default changed since the run). Otherwise the
-    differing fields name every run. A single differing field goes by its full name
-    ("rl.planning_horizon=2", as ablate's cells), several by their shortest unambiguous dotted
-    suffixes ("goal=[18, 18], alpha=0.1").
+    the run's own presets give (a --set, or a default changed since the run). Otherwise a
+    differing field names the runs whose value is not the one most settings share ("use_cem=
+    false" beside the default runs, which then go by their preset's name); where no value is
+    the most shared (two settings, one field each way) it names every run. Two settings that
+    differ in a field cannot both hold its common value, so no two settings share a label. A single differing field
+    goes by its full name ("rl.planning_horizon=2", as ablate's cells), several by their
+    shortest unambiguous dotted suffixes ("goal=[18, 18], alpha=0.1").
+
+    ``pretrained`` (one per run: (identity, path) of the pre-training it started from, or
+    None): runs from different pre-trainings are different settings, named
+    ``pretrained=<shortest distinguishing tail of its path>``.
     """
     flats = [_flatten(_complete(p)) for p in presets]
+    if pretrained is not None and len({p[0] if p else None for p in pretrained}) > 1:
+        ids = list(dict.fromkeys(p for p in pretrained if p))
+        names = dict(zip((i for i, _ in ids), _pretrained_names([q for _, q in ids]), strict=True))
+        for f, p in zip(flats, pretrained, strict=True):
+            f["pretrained"] = names[p[0]] if p else "none"
     keys = sorted({k for f in flats for k in f})
     varying = [
         k
@@ -241,10 +283,27 @@ def group_labels(presets: list[dict[str, Any]]) -> list[str]:
     # one field: its full name, as `skimo ablate --param` labels its cells; several: short ones
     short = {k: k for k in varying} if len(varying) == 1 else _short_names(varying)
     drop_base = len(set(bases)) == 1
+
+    def key(v: Any) -> str:
+        return json.dumps(v, sort_keys=True, default=str)
+
+    settings = list(dict.fromkeys(tuple(key(f.get(k)) for k in varying) for f in flats))
+    common: dict[str, str | None] = {}  # the value most settings share, None on a tie
+    for i, k in enumerate(varying):
+        counts: dict[str, int] = {}
+        for st in settings:
+            counts[st[i]] = counts.get(st[i], 0) + 1
+        ranked = sorted(counts.items(), key=lambda kv: -kv[1])
+        tie = len(ranked) > 1 and ranked[0][1] == ranked[1][1]
+        common[k] = None if tie else ranked[0][0]
+
     labels = []
     for n, flat, own in zip(named, flats, resolved, strict=True):
         head = (" + ".join(n[1:] if drop_base else n) or n[0]) if by_preset else ""
-        shown = [k for k in varying if own is None or not _same(flat.get(k), own.get(k))]
+        if own is not None:  # other presets: the fields those presets do not explain
+            shown = [k for k in varying if not _same(flat.get(k), own.get(k))]
+        else:  # a setting differs from another where one of them is not the common value
+            shown = [k for k in varying if common[k] is None or key(flat.get(k)) != common[k]]
         fields = ", ".join(f"{short[k]}={_format(flat.get(k))}" for k in shown)
         labels.append(", ".join(x for x in (head, fields) if x) or n[0])
     return labels
@@ -253,7 +312,8 @@ def group_labels(presets: list[dict[str, Any]]) -> list[str]:
 def group_runs(runs: list[RunData]) -> list[GroupData]:
     """Group runs by what differs between them (seed aside): :func:`group_labels`."""
     groups: dict[str, GroupData] = {}
-    for run, label in zip(runs, group_labels([r.preset for r in runs]), strict=True):
+    labels = group_labels([r.preset for r in runs], [r.pretrained for r in runs])
+    for run, label in zip(runs, labels, strict=True):
         groups.setdefault(label, GroupData(label)).runs.append(run)
     for g in groups.values():
         g.runs.sort(key=lambda r: r.seed)
