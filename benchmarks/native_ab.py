@@ -1,14 +1,20 @@
-"""Do the hand-written native kernels pay on this machine? (issue 28 item 1)
+"""Do the hand-written kernels pay on this machine? (issue 28 item 1)
 
-Interleaved A/B of ``SKIMO_NATIVE=1`` (the default: ``engine/_native.c`` through ctypes) against
-``SKIMO_NATIVE=0`` (the same algebra in PyTorch ops) for the three costs the training loops are
-made of: the pre-training update (``benchmarks/pretrain.py``'s worker), the downstream update
-(``benchmarks/rl_update.py``) and one CEM plan (``benchmarks/plan.py``, fused evaluator), each
-in its own fresh subprocess, rounds alternating the order (A B, B A, ...). Reports the median
-time per setting and the ratio off/on (> 1: the kernels make it faster), with the CPU model.
-The issue keeps a kernel only where the end-to-end loop it serves is >= 1.2x faster with it.
+Interleaved A/B of a switch, on against off, for the costs the training loops are made of: the
+pre-training update (``benchmarks/pretrain.py``'s worker), the downstream update
+(``benchmarks/rl_update.py``), one CEM plan (``benchmarks/plan.py``) and the end-to-end
+downstream loop (``benchmarks/train.py``: Maze at N = 10 with update rounds, seconds per env
+step), each in its own fresh subprocess, rounds alternating the order (A B, B A, ...). Reports
+the median time per setting and the ratio off/on (> 1: the switch's code makes it faster), with
+the CPU model. The issue keeps hand-written code only where the end-to-end loop it serves is
+>= 1.2x faster with it.
 
-    python benchmarks/native_ab.py [--rounds 3] [--threads 1] [--out benchmarks/results/native_ab.json]
+``--switch native`` (default): ``SKIMO_NATIVE=1`` (``engine/_native.c`` through ctypes) against
+``=0`` (the same algebra in PyTorch ops). ``--switch fused``: ``SKIMO_FUSED=1`` (the planner's
+fused evaluator, the pre-training's fused L_BC) against ``=0`` (the modules' own forward and
+backward); the native kernels stay as the environment sets them.
+
+    python benchmarks/native_ab.py [--switch native|fused] [--rounds 3] [--threads 1] [--cases ...]
 """
 
 from __future__ import annotations
@@ -33,20 +39,25 @@ CASES = {
     "rl update, kitchen": ("rl_update.py", ["--worker", "kitchen", "--quick"], "median_ms"),
     "plan, maze N=10": ("plan.py", ["--worker", "maze", "--quick", "--no-plain"], "fused.median_ms"),
     "plan, kitchen N=3": ("plan.py", ["--worker", "kitchen", "--quick", "--no-plain"], "fused.median_ms"),
+    "train loop, maze N=10": ("train.py", ["--steps", "1000", "--out", "", "--json"], "with_updates_env_steps_per_s"),
 }  # fmt: skip
+SWITCHES = {"native": "SKIMO_NATIVE", "fused": "SKIMO_FUSED"}
 
 
 def _seconds(result: dict, field: str) -> float:
-    """The value at dotted ``field`` of a worker's JSON, in seconds (``*_ms`` fields in ms)."""
+    """The value at dotted ``field`` of a worker's JSON, in seconds (``*_ms`` fields in ms,
+    ``*_per_s`` rates inverted: seconds per unit)."""
     value = result
     for part in field.split("."):
         value = value[part]
+    if field.endswith("_per_s"):
+        return 1.0 / float(value)
     return float(value) / (1000 if field.endswith("_ms") else 1)
 
 
-def run(case: str, native: bool, threads: int) -> dict:
+def run(case: str, native: bool, threads: int, switch: str = "native") -> dict:
     script, args, field = CASES[case]
-    env = {**os.environ, "SKIMO_NATIVE": "1" if native else "0"}
+    env = {**os.environ, SWITCHES[switch]: "1" if native else "0"}
     cmd = [sys.executable, str(ROOT / "benchmarks" / script), *args, "--threads", str(threads)]
     proc = subprocess.run(cmd, capture_output=True, text=True, check=True, env=env)
     res = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -58,16 +69,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "native_ab.json"))
+    ap.add_argument("--switch", choices=list(SWITCHES), default="native")
+    ap.add_argument("--out", default=None, help="default: benchmarks/results/<switch>_ab.json")
     a = ap.parse_args(argv)
     load_before = os.getloadavg()
     results = []
     for r in range(a.rounds):
         for case in a.cases:
             for native in (True, False) if r % 2 == 0 else (False, True):
-                got = run(case, native, a.threads)
+                got = run(case, native, a.threads, a.switch)
                 results.append(got)
-                print(f"round {r} {case:26s} native={'on ' if native else 'off'} {got['seconds'] * 1000:9.1f} ms", flush=True)  # fmt: skip
+                print(f"round {r} {case:26s} {a.switch}={'on ' if native else 'off'} {got['seconds'] * 1000:9.1f} ms", flush=True)  # fmt: skip
     table = []
     for case in a.cases:
         on = [x["seconds"] for x in results if x["case"] == case and x["native"]]
@@ -75,11 +87,13 @@ def main(argv: list[str] | None = None) -> int:
         table.append({"case": case, "on_ms": 1000 * statistics.median(on),
                       "off_ms": 1000 * statistics.median(off),
                       "off_over_on": statistics.median(off) / statistics.median(on)})  # fmt: skip
-    print(f"\n{'case':26s} {'native on':>10s} {'off':>10s} {'off/on':>7s}")
+    print(f"\n{'case':26s} {a.switch + ' on':>10s} {'off':>10s} {'off/on':>7s}")
     for t in table:
         print(f"{t['case']:26s} {t['on_ms']:9.1f}ms {t['off_ms']:9.1f}ms {t['off_over_on']:7.3f}")
-    report = make_report(machine_info([a.threads]), load_before, results, table=table)
-    write_report(a.out, report)
+    report = make_report(
+        machine_info([a.threads]), load_before, results, table=table, switch=a.switch
+    )
+    write_report(a.out or str(ROOT / "benchmarks" / "results" / f"{a.switch}_ab.json"), report)
     return 0
 
 

@@ -114,8 +114,11 @@ def worker(name: str, sets: int, reps: int, warmup: int, threads: int, plain: bo
     out = torch.empty(PEAK_SIZE, PEAK_SIZE)
     matmul_peak(a, b, 2, out=out)  # warm-up
 
+    # "fused": what a run plans with (the plain evaluator under SKIMO_FUSED=0, for the
+    # switch's A/B in native_ab.py); "plain": the modules' own forward, always
     variants = {"fused": PlannerModel.from_model(model, model.prior)}
-    assert variants["fused"].fused is not None, "the fused evaluator does not cover this preset"
+    if os.environ.get("SKIMO_FUSED", "1") != "0":
+        assert variants["fused"].fused is not None, "the fused evaluator does not cover this preset"
     if plain:
         variants["plain"] = PlannerModel.from_model(model, model.prior, fused=False)
     result: dict = {

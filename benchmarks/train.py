@@ -37,6 +37,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "train.json"))
+    ap.add_argument(
+        "--json", action="store_true", help="also print the result as one JSON line (last)"
+    )
     args = ap.parse_args(argv)
 
     import torch
@@ -106,6 +109,10 @@ def main(argv: list[str] | None = None) -> int:
     }
     if args.out:
         write_report(args.out, report)
+    if args.json:
+        import json
+
+        print(json.dumps(res))
     return 0
 
 

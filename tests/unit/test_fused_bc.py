@@ -116,3 +116,29 @@ def test_pretrain_loss_gradients_equal_the_literal_reference() -> None:
             assert a is None or torch.count_nonzero(a) == 0, p.shape
             continue
         torch.testing.assert_close(a, b, rtol=2e-4, atol=2e-6)
+
+
+def test_skimo_fused_0_takes_the_plain_bc_path_with_the_same_loss(monkeypatch) -> None:
+    """SKIMO_FUSED=0 (issue 28's end-to-end A/B switch): fused_bc is not called, and the loss
+    and its gradients are those of the fused path."""
+    preset = load_preset("maze", ["debug"])
+    model, cfg = build_model(preset), preset.pretrain
+    batch = make_batch(preset, 8)
+    params = [p for p in model.parameters() if p.requires_grad]
+    fused_losses, _ = pretrain_loss(model, batch, cfg, gen(3))
+    g_fused = torch.autograd.grad(fused_losses.total, params, allow_unused=True)
+    monkeypatch.setenv("SKIMO_FUSED", "0")
+    import skimo_cli.engine.losses as losses_mod
+
+    def refuse(*a, **k):
+        raise AssertionError("fused_bc called with SKIMO_FUSED=0")
+
+    monkeypatch.setattr(losses_mod, "fused_bc", refuse)
+    plain_losses, _ = pretrain_loss(model, batch, cfg, gen(3))
+    g_plain = torch.autograd.grad(plain_losses.total, params, allow_unused=True)
+    torch.testing.assert_close(plain_losses.total, fused_losses.total, rtol=1e-5, atol=1e-6)
+    for a, b in zip(g_plain, g_fused, strict=True):
+        if a is None or b is None:
+            assert (a is None or not a.any()) and (b is None or not b.any())
+            continue
+        torch.testing.assert_close(a, b, rtol=2e-4, atol=2e-6)

@@ -457,3 +457,15 @@ def test_policy_only_planning_picks_the_best_policy_sequence(debug_model, fused)
     assert torch.allclose(mean, (1 - cfg.momentum) * seqs[:, :, best])  # mu^0 = 0, momentum
     with pytest.raises(ValueError, match="nothing to plan over"):
         CEMConfig(**{**cfg.model_dump(), "num_policy_trajs": 0})
+
+
+def test_skimo_fused_0_plans_through_the_modules_and_matches(debug_model, monkeypatch):
+    """SKIMO_FUSED=0 (the end-to-end A/B switch of issue 28): no fused evaluator, same plan."""
+    preset, model, h0 = debug_model
+    fused = P.PlannerModel.from_model(model, model.prior)
+    assert fused.fused is not None
+    monkeypatch.setenv("SKIMO_FUSED", "0")
+    plain = P.PlannerModel.from_model(model, model.prior)
+    assert plain.fused is None
+    a, b = _plan_all(fused, h0, preset.cem, seed=4), _plan_all(plain, h0, preset.cem, seed=4)
+    assert torch.allclose(a[0], b[0], atol=1e-4) and torch.allclose(a[1], b[1], atol=1e-4)

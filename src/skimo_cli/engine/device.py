@@ -1,7 +1,8 @@
-"""The one place where the compute device is resolved."""
+"""The one place where the compute device (and the hand-written fused paths) are resolved."""
 
 from __future__ import annotations
 
+import os
 from typing import TYPE_CHECKING
 
 from skimo_cli.errors import UsageError
@@ -49,3 +50,11 @@ def restore_generator(gen: torch.Generator, state: torch.Tensor, what: str) -> N
             f"resume it with --device {other} (random streams continue only on the same kind of "
             "device)"
         ) from None
+
+
+def fused_enabled() -> bool:
+    """Whether the hand-written fused re-writes run where they apply: the planner's fused
+    evaluator (planner.py) and the pre-training's fused L_BC pass (fused_bc.py). On unless
+    ``SKIMO_FUSED=0``, which runs the modules' own forward/backward instead (the same algebra;
+    for the end-to-end A/B of issue 28: ``benchmarks/native_ab.py --switch fused``)."""
+    return os.environ.get("SKIMO_FUSED", "1") != "0"

@@ -49,6 +49,7 @@ from typing import Literal, NamedTuple
 import torch
 from torch import Tensor
 
+from skimo_cli.engine.device import fused_enabled
 from skimo_cli.engine.distributions import (
     analytic_kl,
     kl_from_moments,
@@ -147,7 +148,8 @@ def pretrain_loss(
     # e_{tH} and returns their gradient here (fused_bc.py; same values as the plain graph).
     open_loop = model.open_loop is not None  # SPiRL's original skills: no state in q or the decoder
     fuse_bc = (
-        not open_loop
+        fused_enabled()
+        and not open_loop
         and isinstance(model.skill_encoder, SkillEncoderMLP)
         and model.ll_encoder.mlp.activation == model.ll_policy.mlp.activation != "silu"
         and len(model.ll_policy.mlp.layers) >= 2

@@ -74,6 +74,7 @@ import torch
 from torch import Tensor
 
 from skimo_cli.engine import native
+from skimo_cli.engine.device import fused_enabled
 from skimo_cli.engine.distributions import TanhNormal, standard_normal
 from skimo_cli.engine.nets import MLP, Critic, EnsembleLinear, Linear
 from skimo_cli.engine.skills import SkillPrior
@@ -233,7 +234,7 @@ class PlannerModel:
             q_min=lambda h, z: world.Q(h, z).min(0).values,
             policy=policy,
             skill_dim=model.skill_dim,
-            fused=heads if fused and _fusable(heads) else None,
+            fused=heads if fused and fused_enabled() and _fusable(heads) else None,
         )
 
 
