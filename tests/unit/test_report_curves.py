@@ -93,8 +93,9 @@ def test_group_labels_name_only_what_differs_between_the_groups():
         "maze",
     ]
     # the same presets: only the differing fields, by their shortest unambiguous names
+    # (on a tie the preset's own value goes unsaid: alpha=1; neither goal is the preset's)
     same = [_preset([], ["env.goal=[18,18]", "rl.alpha=0.1"]), _preset([], ["env.goal=[16,24]"])]
-    assert group_labels(same) == ["goal=[18, 18], alpha=0.1", "goal=[16, 24], alpha=1"]
+    assert group_labels(same) == ["goal=[18, 18], alpha=0.1", "goal=[16, 24]"]
     # overlays every run shares are not mentioned (the base names the run with no other)
     shared = [_preset(["debug", "maze_near"]), _preset(["debug", "maze_near", "paper_literal"])]
     assert group_labels(shared) == ["maze", "paper_literal"]
@@ -157,7 +158,7 @@ def test_labels_ignore_fields_added_since_a_run_was_made():
     del old["dreamer"]  # the section added later
     del old["rl"]["algorithm"]
     labels = group_labels([old, new])
-    assert labels == ["rl.batch_size=16", "rl.batch_size=64"]
+    assert labels == ["maze", "rl.batch_size=64"]  # the preset's own batch size goes unsaid
 
 
 def test_labels_name_only_what_sets_a_run_apart_and_its_pretraining():
@@ -194,8 +195,23 @@ def test_labels_name_only_what_sets_a_run_apart_and_its_pretraining():
         "pretrained=20261224-pretrain/checkpoints/step_000004000",
         "pretrained=step_000001000",
     ]
-    # one pre-training for all: not mentioned
+    # one pre-training for all: not mentioned; two settings: the preset's value goes unsaid
     assert group_labels([kitchen(), kitchen("rl.use_cem=false")], [a, a]) == [
-        "rl.use_cem=true",
+        "kitchen",
         "rl.use_cem=false",
+    ]
+    # a tie where neither value is the preset's: both named
+    two = [kitchen("rl.planning_horizon=5"), kitchen("rl.planning_horizon=10")]
+    assert group_labels(two) == ["rl.planning_horizon=5", "rl.planning_horizon=10"]
+    # four settings with a two-two tie on action_selection: the preset's 'gaussian' unsaid
+    four = [
+        kitchen(), kitchen("rl.use_cem=false"),
+        kitchen("cem.action_selection=elite", "cem.init_std=2"),
+        kitchen("cem.action_selection=elite", "cem.num_samples=0", "cem.num_elites=5"),
+    ]  # fmt: skip
+    assert group_labels(four) == [
+        "kitchen",
+        "use_cem=false",
+        "action_selection=elite, init_std=2",
+        "action_selection=elite, num_elites=5, num_samples=0",
     ]

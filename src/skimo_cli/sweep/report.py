@@ -248,8 +248,9 @@ def group_labels(
     out), and a differing field is added to a run's label only where its value is not the one
     the run's own presets give (a --set, or a default changed since the run). Otherwise a
     differing field names the runs whose value is not the one most settings share ("use_cem=
-    false" beside the default runs, which then go by their preset's name); where no value is
-    the most shared (two settings, one field each way) it names every run. Two settings that
+    false" beside the default runs, which then go by their preset's name); where values tie
+    (two settings, one field each way) the preset's own value counts as the shared one, and
+    where neither is the preset's the field names every run. Two settings that
     differ in a field cannot both hold its common value, so no two settings share a label. A single differing field
     goes by its full name ("rl.planning_horizon=2", as ablate's cells), several by their
     shortest unambiguous dotted suffixes ("goal=[18, 18], alpha=0.1").
@@ -288,14 +289,22 @@ def group_labels(
         return json.dumps(v, sort_keys=True, default=str)
 
     settings = list(dict.fromkeys(tuple(key(f.get(k)) for k in varying) for f in flats))
-    common: dict[str, str | None] = {}  # the value most settings share, None on a tie
+    # the preset's own value of each field when every run's presets give the same one
+    defaults: dict[str, str] = {}
+    if not by_preset and varying:
+        own_all = [_resolved(p) for p in presets[:1]]
+        if own_all[0] is not None:
+            defaults = {k: key(own_all[0].get(k)) for k in varying if k in own_all[0]}
+    common: dict[str, str | None] = {}  # the value most settings share; a tie: the default's
     for i, k in enumerate(varying):
         counts: dict[str, int] = {}
         for st in settings:
             counts[st[i]] = counts.get(st[i], 0) + 1
-        ranked = sorted(counts.items(), key=lambda kv: -kv[1])
-        tie = len(ranked) > 1 and ranked[0][1] == ranked[1][1]
-        common[k] = None if tie else ranked[0][0]
+        top = max(counts.values())
+        best = [v for v, c in counts.items() if c == top]
+        common[k] = (
+            best[0] if len(best) == 1 else (defaults.get(k) if defaults.get(k) in best else None)
+        )
 
     labels = []
     for n, flat, own in zip(named, flats, resolved, strict=True):
