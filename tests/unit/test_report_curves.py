@@ -195,6 +195,15 @@ def test_labels_name_only_what_sets_a_run_apart_and_its_pretraining():
         "pretrained=20261224-pretrain/checkpoints/step_000004000",
         "pretrained=step_000001000",
     ]
+    # other presets too: the pre-training named only where it is not the common one
+    from skimo_cli.presets import load_preset
+
+    mis = load_preset("misaligned_kitchen", [], []).model_dump(mode="json")
+    assert group_labels([kitchen(), mis, kitchen()], [a, a, b]) == [
+        "kitchen",
+        "misaligned_kitchen",
+        "kitchen, pretrained=step_000001000",
+    ]
     # one pre-training for all: not mentioned; two settings: the preset's value goes unsaid
     assert group_labels([kitchen(), kitchen("rl.use_cem=false")], [a, a]) == [
         "kitchen",

@@ -309,10 +309,16 @@ def group_labels(
     labels = []
     for n, flat, own in zip(named, flats, resolved, strict=True):
         head = (" + ".join(n[1:] if drop_base else n) or n[0]) if by_preset else ""
+        uncommon = [k for k in varying if common[k] is None or key(flat.get(k)) != common[k]]
         if own is not None:  # other presets: the fields those presets do not explain
-            shown = [k for k in varying if not _same(flat.get(k), own.get(k))]
+            # (the pre-training is no preset field: named where it is not the common one)
+            shown = [
+                k
+                for k in varying
+                if (k in uncommon if k == "pretrained" else not _same(flat.get(k), own.get(k)))
+            ]
         else:  # a setting differs from another where one of them is not the common value
-            shown = [k for k in varying if common[k] is None or key(flat.get(k)) != common[k]]
+            shown = uncommon
         fields = ", ".join(f"{short[k]}={_format(flat.get(k))}" for k in shown)
         labels.append(", ".join(x for x in (head, fields) if x) or n[0])
     return labels
