@@ -96,6 +96,7 @@ def _time_plans(plan, reps: int) -> tuple[list[float], list[float]]:
 def worker(name: str, sets: int, reps: int, warmup: int, threads: int, plain: bool) -> dict:
     import torch
 
+    from skimo_cli.engine.device import fused_enabled
     from skimo_cli.engine.planner import PlannerModel, cem_plan, planning_schedule
     from skimo_cli.engine.world_model import build_model
     from skimo_cli.presets import load_preset
@@ -117,7 +118,7 @@ def worker(name: str, sets: int, reps: int, warmup: int, threads: int, plain: bo
     # "fused": what a run plans with (the plain evaluator under SKIMO_FUSED=0, for the
     # switch's A/B in native_ab.py); "plain": the modules' own forward, always
     variants = {"fused": PlannerModel.from_model(model, model.prior)}
-    if os.environ.get("SKIMO_FUSED", "1") != "0":
+    if fused_enabled():
         assert variants["fused"].fused is not None, "the fused evaluator does not cover this preset"
     if plain:
         variants["plain"] = PlannerModel.from_model(model, model.prior, fused=False)

@@ -8,7 +8,7 @@ the checkpoint's own schedule step). At every plan it records how many subtasks 
 order so far and, for the skill CEM chose, its squared z-score under the frozen skill prior and
 under the task policy (before the tanh; about 1 for their own samples), the share of its
 dimensions at the clamp (|z| > 0.99), and the spread of the elites' planned returns (top minus
-64th), the best planned return G_max beside the discounted return that followed (per skill,
+last elite), the best planned return G_max beside the discounted return that followed (per skill,
 the planner's gamma; mean over plans, the others are medians), and the one-skill reward R and
 critic min Q at the state for the chosen skill and for 64 samples of the task policy (mean), and
 how often a subtask already credited is no longer at its goal when the plan is made ("undone":
@@ -90,8 +90,8 @@ def measure(target: str, episodes: int, seed: int) -> dict:
                 s = model.preprocess(torch.as_tensor(obs, dtype=torch.float32)[None])
                 p = frozen(frozen.encode(s))
                 pi = policy(model.encode(torch.as_tensor(obs, dtype=torch.float32)[None]))
-                lp_prior = zscore2(p, z)
-                lp_pi = zscore2(pi, z)
+                z2_prior = zscore2(p, z)
+                z2_pi = zscore2(pi, z)
                 near = float((z.abs() > 0.99).float().mean())
                 pm = agent.planner_model
                 h = model.encode(torch.as_tensor(obs, dtype=torch.float32)[None])
@@ -103,7 +103,7 @@ def measure(target: str, episodes: int, seed: int) -> dict:
                 r_pol = float(pm.reward(hp, zp).mean()) if pm else float("nan")
             er = stats.get("elite_returns")
             spread = float(er[0] - er[-1]) if er is not None else float("nan")
-            episode.append((k, {"z2_prior": lp_prior, "z2_policy": lp_pi, "saturated": near, "undone": undone(info),
+            episode.append((k, {"z2_prior": z2_prior, "z2_policy": z2_pi, "saturated": near, "undone": undone(info),
                             "R_chosen": r_chosen, "Q_chosen": q_chosen, "R_policy": r_pol, "Q_policy": q_pol,
                             "spread": spread,
                             "return_max": float(stats["return_max"]) if stats else float("nan")}))  # fmt: skip

@@ -92,15 +92,22 @@ def test_no_grad_forward_and_bad_inputs() -> None:
         fb.fused_bc(enc, MLP(10, 4, 8, 1, "elu", generator=g), 5.0, s, z, acts)
 
 
-def test_pretrain_loss_gradients_equal_the_literal_reference() -> None:
-    """Maze takes the fused path; every parameter's gradient of Eq. 5 (joint training) matches
-    the literal per-step loss of test_pretrain_loss.py, 1/N hook included."""
+def _maze_loss_and_grads():
+    """Eq. 5 on a debug Maze batch (the fused L_BC path unless SKIMO_FUSED=0): the model, its
+    batch, config and trainable parameters, the total loss and its gradients."""
     preset = load_preset("maze", ["debug"])
     model, cfg = build_model(preset), preset.pretrain
     batch = make_batch(preset, 8)
     params = [p for p in model.parameters() if p.requires_grad]
     losses, _ = pretrain_loss(model, batch, cfg, gen(3))
-    got = torch.autograd.grad(losses.total, params, allow_unused=True)
+    grads = torch.autograd.grad(losses.total, params, allow_unused=True)
+    return model, batch, cfg, params, losses.total, grads
+
+
+def test_pretrain_loss_gradients_equal_the_literal_reference() -> None:
+    """Maze takes the fused path; every parameter's gradient of Eq. 5 (joint training) matches
+    the literal per-step loss of test_pretrain_loss.py, 1/N hook included."""
+    model, batch, cfg, params, _total, got = _maze_loss_and_grads()
     ref = reference_loss(model, batch, cfg, 3)
     assert cfg.joint_training
     n = cfg.num_skills
@@ -121,12 +128,7 @@ def test_pretrain_loss_gradients_equal_the_literal_reference() -> None:
 def test_skimo_fused_0_takes_the_plain_bc_path_with_the_same_loss(monkeypatch) -> None:
     """SKIMO_FUSED=0 (issue 28's end-to-end A/B switch): fused_bc is not called, and the loss
     and its gradients are those of the fused path."""
-    preset = load_preset("maze", ["debug"])
-    model, cfg = build_model(preset), preset.pretrain
-    batch = make_batch(preset, 8)
-    params = [p for p in model.parameters() if p.requires_grad]
-    fused_losses, _ = pretrain_loss(model, batch, cfg, gen(3))
-    g_fused = torch.autograd.grad(fused_losses.total, params, allow_unused=True)
+    model, batch, cfg, params, fused_total, g_fused = _maze_loss_and_grads()
     monkeypatch.setenv("SKIMO_FUSED", "0")
     import skimo_cli.engine.losses as losses_mod
 
@@ -136,7 +138,7 @@ def test_skimo_fused_0_takes_the_plain_bc_path_with_the_same_loss(monkeypatch) -
     monkeypatch.setattr(losses_mod, "fused_bc", refuse)
     plain_losses, _ = pretrain_loss(model, batch, cfg, gen(3))
     g_plain = torch.autograd.grad(plain_losses.total, params, allow_unused=True)
-    torch.testing.assert_close(plain_losses.total, fused_losses.total, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(plain_losses.total, fused_total, rtol=1e-5, atol=1e-6)
     for a, b in zip(g_plain, g_fused, strict=True):
         if a is None or b is None:
             assert (a is None or not a.any()) and (b is None or not b.any())

@@ -69,10 +69,10 @@ def test_an_archived_run_with_gzipped_metrics_is_read_like_a_live_one(tmp_path):
     )
 
 
-def _preset(overlays=(), sets=()):
+def _preset(overlays=(), sets=(), base="maze"):
     from skimo_cli.presets import load_preset
 
-    return load_preset("maze", list(overlays), list(sets)).model_dump(mode="json")
+    return load_preset(base, list(overlays), list(sets)).model_dump(mode="json")
 
 
 def test_group_labels_name_only_what_differs_between_the_groups():
@@ -167,9 +167,7 @@ def test_labels_name_only_what_sets_a_run_apart_and_its_pretraining():
     from skimo_cli.sweep.report import group_labels
 
     def kitchen(*sets):
-        from skimo_cli.presets import load_preset
-
-        return load_preset("kitchen", [], list(sets)).model_dump(mode="json")
+        return _preset([], sets, base="kitchen")
 
     presets = [
         kitchen(), kitchen(),  # two seeds of the default
@@ -196,9 +194,7 @@ def test_labels_name_only_what_sets_a_run_apart_and_its_pretraining():
         "pretrained=step_000001000",
     ]
     # other presets too: the pre-training named only where it is not the common one
-    from skimo_cli.presets import load_preset
-
-    mis = load_preset("misaligned_kitchen", [], []).model_dump(mode="json")
+    mis = _preset(base="misaligned_kitchen")
     assert group_labels([kitchen(), mis, kitchen()], [a, a, b]) == [
         "kitchen",
         "misaligned_kitchen",

@@ -250,10 +250,10 @@ def group_labels(
     differing field names the runs whose value is not the one most settings share ("use_cem=
     false" beside the default runs, which then go by their preset's name); where values tie
     (two settings, one field each way) the preset's own value counts as the shared one, and
-    where neither is the preset's the field names every run. Two settings that
-    differ in a field cannot both hold its common value, so no two settings share a label. A single differing field
-    goes by its full name ("rl.planning_horizon=2", as ablate's cells), several by their
-    shortest unambiguous dotted suffixes ("goal=[18, 18], alpha=0.1").
+    where neither is the preset's the field names every run. Two settings that differ in a
+    field cannot both hold its common value, so no two settings share a label. A single
+    differing field goes by its full name ("rl.planning_horizon=2", as ablate's cells),
+    several by their shortest unambiguous dotted suffixes ("goal=[18, 18], alpha=0.1").
 
     ``pretrained`` (one per run: (identity, path) of the pre-training it started from, or
     None): runs from different pre-trainings are different settings, named
@@ -291,10 +291,9 @@ def group_labels(
     settings = list(dict.fromkeys(tuple(key(f.get(k)) for k in varying) for f in flats))
     # the preset's own value of each field when every run's presets give the same one
     defaults: dict[str, str] = {}
-    if not by_preset and varying:
-        own_all = [_resolved(p) for p in presets[:1]]
-        if own_all[0] is not None:
-            defaults = {k: key(own_all[0].get(k)) for k in varying if k in own_all[0]}
+    own_preset = _resolved(presets[0]) if varying and not by_preset else None
+    if own_preset is not None:
+        defaults = {k: key(own_preset[k]) for k in varying if k in own_preset}
     common: dict[str, str | None] = {}  # the value most settings share; a tie: the default's
     for i, k in enumerate(varying):
         counts: dict[str, int] = {}
