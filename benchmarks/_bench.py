@@ -147,10 +147,12 @@ def print_rows(rows: list[tuple[str, str]]) -> None:
         print(f"{k:<{width}}  {v}")
 
 
-def maze_train_job(tmp, episode_length: int, name: str):
-    """A downstream ``TrainRun`` on the Table 2 Maze preset with random weights (speed does not
-    depend on them) in the folder ``tmp``, its schedules at their end (N = 10, past warm-up) and
-    no evaluation, checkpoint or plan log due: what ``train.py`` and ``threads.py`` time."""
+def train_job(tmp, episode_length: int, name: str, preset_name: str = "maze"):
+    """A downstream ``TrainRun`` on a Table 2 preset (Maze: N = 10; Kitchen: N = 3) with random
+    weights (speed does not depend on them) in the folder ``tmp``, its schedules at their end
+    (full planning horizon, past warm-up) and
+    no evaluation, checkpoint or plan log due and the warm-up burst done: what ``train.py`` and
+    ``threads.py`` time."""
     import torch
 
     from skimo_cli.engine.loops.downstream import TrainRun
@@ -159,7 +161,7 @@ def maze_train_job(tmp, episode_length: int, name: str):
     from skimo_cli.runlog.rundir import create_run_dir
 
     preset = load_preset(
-        "maze", [], [f"env.episode_length={episode_length}", "rl.total_steps=100000000"]
+        preset_name, [], [f"env.episode_length={episode_length}", "rl.total_steps=100000000"]
     )
     model = build_model(preset)
     payload = {
@@ -172,4 +174,7 @@ def maze_train_job(tmp, episode_length: int, name: str):
     job = TrainRun(preset, payload, run, device=torch.device("cpu"), seed=0)
     job.env_step = job.schedule_step = preset.rl.warmup_steps + preset.cem.horizon_decay_steps
     job.next_eval = job.next_checkpoint = job.next_plan_log = 10**12
+    # the steady state: the warm-up's make-up burst (rl.warmup_update_burst, 1,000 updates at
+    # Maze sizes, once per run) would otherwise land in the timed episode and decide the rate
+    job.burst_done = True
     return preset, job

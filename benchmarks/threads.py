@@ -40,7 +40,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
-from _bench import machine_info, make_report, maze_train_job, write_report  # noqa: E402
+from _bench import machine_info, make_report, train_job, write_report  # noqa: E402
 
 SETTINGS: dict[str, dict[str, str]] = {
     "skimo default": {},
@@ -77,7 +77,7 @@ def _pretrain_rate(updates: int) -> float:
 
 def _train_rate(env_steps: int) -> float:
     with tempfile.TemporaryDirectory() as tmp:
-        _preset, job = maze_train_job(tmp, env_steps, "bench-threads")
+        _preset, job = train_job(tmp, env_steps, "bench-threads")
         job.run_until(job.env_step + env_steps)  # plans only: fills the replay
         t = time.perf_counter()
         job.run_until(job.env_step + env_steps)  # plans + update rounds

@@ -1,16 +1,19 @@
-"""End-to-end downstream-RL speed on Maze: env steps/s after warm-up at the full planning horizon.
+"""End-to-end downstream-RL speed (Maze, or Kitchen with ``--preset kitchen``): env steps/s after
+warm-up at the full planning horizon.
 
 Also the update's FLOP floor (``benchmarks/rl_update.py``'s count) and the update time against
 it at the one-thread matmul peak (the issue states its targets "on 2 cores" against "the peak"
 of this host, ~150 GFLOP/s, its one-thread peak) and at this run's thread count.
 
 Runs the real training loop (``TrainRun``: CEM plan every H steps, the frozen low-level policy,
-MCAP logging, update rounds of 10 mini-batches every 500 env steps) on the Table 2 Maze preset
-with randomly initialised networks (speed does not depend on the weights), with the planning
-schedule set to its end (N = 10) and the env step past warm-up. The first episode fills the
-replay (plans only); the second one includes the update rounds. Prints a table, writes JSON.
+MCAP logging, update rounds of 10 mini-batches every 500 env steps) on the Table 2 Maze (or
+Kitchen) preset with randomly initialised networks (speed does not depend on the weights), the
+schedule set to its end (Maze N = 10, Kitchen N = 3), the env step past warm-up and the
+warm-up's make-up burst done (a run does it once). The first episode (``--steps`` long) fills
+the replay (plans only); the second one includes the update rounds. Prints a table, writes JSON.
 
-    python benchmarks/train.py [--steps 2000] [--threads 2] [--out benchmarks/results/train.json]
+    python benchmarks/train.py [--steps 2000] [--threads 2] [--preset maze|kitchen]
+                               [--out benchmarks/results/train.json]
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 # Runs as `python benchmarks/train.py`, so sys.path[0] is benchmarks/ and `_bench` imports.
-from _bench import NOTE, machine_info, matmul_rate, maze_train_job, write_report  # noqa: E402
+from _bench import NOTE, machine_info, matmul_rate, train_job, write_report  # noqa: E402
 from rl_update import update_flops  # noqa: E402
 
 
@@ -36,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
         "--steps", type=int, default=2000, help="env steps per measured episode (episode length)"
     )
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--preset", choices=["maze", "kitchen"], default="maze")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "train.json"))
     ap.add_argument(
         "--json", action="store_true", help="also print the result as one JSON line (last)"
@@ -46,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
-        preset, job = maze_train_job(tmp, args.steps, "bench-train")
+        preset, job = train_job(tmp, args.steps, "bench-train", args.preset)
         t0 = time.perf_counter()
         job.run_until(job.env_step + args.steps)  # episode 1: plans only (replay still empty)
         t1 = time.perf_counter()
@@ -81,14 +85,15 @@ def main(argv: list[str] | None = None) -> int:
         peaks[thr] = max(max(matmul_rate(a, bm, 3)) for _ in range(3))
     torch.set_num_threads(args.threads)
     res = {
-        "preset": "maze",
+        "preset": args.preset,
         "planning_horizon": preset.rl.planning_horizon,
         "episode_steps": args.steps,
         "plans_only_env_steps_per_s": args.steps / (t1 - t0),
         "plans_only_ms_per_skill": (t1 - t0) / plans * 1e3,
         "with_updates_env_steps_per_s": args.steps / (t2 - t1),
         "updates_in_episode": n_updates,
-        "update_ms_batch_128": update_ms,
+        "batch_size": preset.rl.batch_size,
+        "update_ms": update_ms,
         "update_gflop": gflop,
         "one_thread_peak_gflops": peaks[1],
         "update_x_floor_one_thread_peak": update_ms / (gflop / peaks[1] * 1e3),

@@ -550,3 +550,32 @@ def test_elu_custom_backward_matches_autograd():
     assert torch.autograd.gradcheck(
         activation_fn("elu"), (x[:64].detach().clone().requires_grad_(True),)
     )
+
+
+def test_skimo_fused_0_runs_the_plain_modules_with_the_same_values(monkeypatch) -> None:
+    """SKIMO_FUSED=0 (issue 28's A/B switch): MLP, its grouped form and the Critic run their
+    plain-autograd references (the fused autograd functions are never called), with the fused
+    path's values and gradients."""
+    mlp, critic = (
+        MLP(12, 6, 16, 4, "elu", generator=gen(3)),
+        Critic(12, 16, 4, 2, "elu", generator=gen(4)),
+    )
+    x = torch.randn(40, 12, generator=gen(5), requires_grad=True)
+    params = [x, *mlp.parameters(), *critic.parameters()]
+
+    def outputs():
+        grouped = mlp.forward_grouped(x[:, :8].reshape(4, 10, 8), x[::10, 8:])
+        out = [mlp(x), grouped, critic(x)]
+        return out, torch.autograd.grad(sum(o.square().sum() for o in out), params)
+
+    fused_out, fused_grads = outputs()
+    monkeypatch.setenv("SKIMO_FUSED", "0")
+
+    def refuse(*a, **k):
+        raise AssertionError("a fused autograd function ran under SKIMO_FUSED=0")
+
+    for fn in (nets._FusedMLP, nets._CriticInput, nets._EnsembleLinearELU):
+        monkeypatch.setattr(fn, "apply", refuse)
+    plain_out, plain_grads = outputs()
+    for a, b in zip(plain_out + list(plain_grads), fused_out + list(fused_grads), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)

@@ -356,3 +356,36 @@ def test_plain_reference_mlp_helper_matches_fused() -> None:
         ref = F.elu(ref) if i < 4 else ref
     torch.testing.assert_close(model.world.encoder.mlp._plain(x), ref, atol=1e-6, rtol=1e-6)
     torch.testing.assert_close(model.world.encoder(x), ref, atol=1e-6, rtol=1e-6)
+
+
+def _maze_loss_and_grads():
+    """Eq. 5 on a debug Maze batch: the model, its batch, config and trainable parameters, the
+    total loss and its gradients."""
+    preset = load_preset("maze", ["debug"])
+    model, cfg = build_model(preset), preset.pretrain
+    batch = make_batch(preset, 8)
+    params = [p for p in model.parameters() if p.requires_grad]
+    losses, _ = pretrain_loss(model, batch, cfg, gen(3))
+    grads = torch.autograd.grad(losses.total, params, allow_unused=True)
+    return model, batch, cfg, params, losses.total, grads
+
+
+def test_pretrain_loss_gradients_equal_the_literal_reference() -> None:
+    """Every parameter's gradient of Eq. 5 (joint training, the Maze MLP skill encoder) matches
+    the literal per-step loss of test_pretrain_loss.py, 1/N hook included."""
+    model, batch, cfg, params, _total, got = _maze_loss_and_grads()
+    ref = reference_loss(model, batch, cfg, 3)
+    assert cfg.joint_training
+    n = cfg.num_skills
+    total = (
+        (cfg.recon_coef * ref["loss/recon"] + cfg.consistency_coef * ref["loss/consistency"]) / n
+        + cfg.bc_coef * ref["loss/bc"]
+        + cfg.encoder_kl_coef * ref["loss/encoder_kl"]
+        + cfg.prior_coef * ref["loss/prior_kl"]
+    )
+    want = torch.autograd.grad(total, params, allow_unused=True)
+    for p, a, b in zip(params, got, want, strict=True):
+        if b is None:
+            assert a is None or torch.count_nonzero(a) == 0, p.shape
+            continue
+        torch.testing.assert_close(a, b, rtol=2e-4, atol=2e-6)

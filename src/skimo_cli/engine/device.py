@@ -54,7 +54,9 @@ def restore_generator(gen: torch.Generator, state: torch.Tensor, what: str) -> N
 
 def fused_enabled() -> bool:
     """Whether the hand-written fused re-writes run where they apply: the planner's fused
-    evaluator (planner.py) and the pre-training's fused L_BC pass (fused_bc.py). On unless
-    ``SKIMO_FUSED=0``, which runs the modules' own forward/backward instead (the same algebra;
-    for the end-to-end A/B of issue 28: ``benchmarks/native_ab.py --switch fused``)."""
+    evaluator (planner.py) and the modules' fused autograd functions (nets.py: the chunked MLP,
+    the Critic's input block and its bias + ELU layers). On unless ``SKIMO_FUSED=0``, which runs
+    the same algebra in plain PyTorch ops and autograd instead (``MLP._plain``,
+    ``Critic._plain``, the planner's plain evaluator), for the end-to-end A/B of issue 28:
+    ``benchmarks/native_ab.py --switch fused``."""
     return os.environ.get("SKIMO_FUSED", "1") != "0"

@@ -49,7 +49,6 @@ from typing import Literal, NamedTuple
 import torch
 from torch import Tensor
 
-from skimo_cli.engine.device import fused_enabled
 from skimo_cli.engine.distributions import (
     analytic_kl,
     kl_from_moments,
@@ -57,8 +56,6 @@ from skimo_cli.engine.distributions import (
     standard_normal,
     standard_tanh_normal,
 )
-from skimo_cli.engine.fused_bc import fused_bc
-from skimo_cli.engine.skills import SkillEncoderMLP
 from skimo_cli.engine.world_model import SkiMoModel
 from skimo_cli.presets.schema import PretrainConfig
 
@@ -142,22 +139,9 @@ def pretrain_loss(
     s = model.preprocess(obs)  # [B, NH+1, obs_dim]; also the reconstruction target (§6.4)
     acts = actions.reshape(b, n, big_h, actions.shape[-1])  # [B, N, H, A]
 
-    # §2.2.1: e_k = E^L(s_k), k < NH (s_NH is never an LL input). With the MLP skill encoder,
-    # which reads only e_{tH}, E^L runs here on the N skill-start states only; L_BC below runs
-    # E^L on the other steps and pi^L on all B*NH in one fused, chunked pass that reuses these
-    # e_{tH} and returns their gradient here (fused_bc.py; same values as the plain graph).
+    # §2.2.1: e_k = E^L(s_k), k < NH (s_NH is never an LL input).
     open_loop = model.open_loop is not None  # SPiRL's original skills: no state in q or the decoder
-    fuse_bc = (
-        fused_enabled()
-        and not open_loop
-        and isinstance(model.skill_encoder, SkillEncoderMLP)
-        and model.ll_encoder.mlp.activation == model.ll_policy.mlp.activation != "silu"
-        and len(model.ll_policy.mlp.layers) >= 2
-    )
-    if fuse_bc:
-        e = model.ll_encoder(s[:, 0 : n * big_h : big_h]).unsqueeze(2)  # [B, N, 1, d_h]
-    else:
-        e = model.ll_encoder(s[:, : n * big_h]).reshape(b, n, big_h, -1)  # [B, N, H, d_h]
+    e = model.ll_encoder(s[:, : n * big_h]).reshape(b, n, big_h, -1)  # [B, N, H, d_h]
 
     # §2.2.2: q(z_t | a_{tH:tH+H}, e_{tH..}) for all B*N skills at once; z_t ~ q by rsample.
     q = model.skill_posterior(acts, torch.zeros_like(e) if open_loop else e)  # [B, N, Z]
@@ -191,18 +175,7 @@ def pretrain_loss(
     model_loss = scale_grad(cfg.recon_coef * recon + cfg.consistency_coef * consistency, 1.0 / n)
 
     # L_BC: MSE of pi^L's mode tanh(mu) against a_k, z_t broadcast over the H steps of skill t.
-    if fuse_bc:
-        a_dim = acts.shape[-1]
-        bc = fused_bc(
-            model.ll_encoder.mlp,
-            model.ll_policy.mlp,
-            model.ll_policy.head.mean_bound,
-            s[:, : n * big_h].reshape(b * n * big_h, -1),
-            z.reshape(b * n, -1),
-            acts.reshape(b * n * big_h, a_dim),
-            e0=e.reshape(b * n, -1),  # E^L(s_tH) from above: not recomputed, grads join there
-        )
-    elif open_loop:  # the H actions decoded from z alone (model.skill_decoder: open_loop)
+    if open_loop:  # the H actions decoded from z alone (model.skill_decoder: open_loop)
         assert model.open_loop is not None
         bc = (model.open_loop.act(z) - acts).square().mean()
     else:

@@ -21,6 +21,8 @@ with a transposed weight and a bias -- what ``F.linear`` does -- took 45 ms for 
 pre-training update is dominated by such matmuls over B*N*H rows. The big MLPs also run
 through a chunked, fused forward/backward (:class:`_FusedMLP`) that keeps each row chunk's
 activations in cache across layers; its gradients equal plain autograd's (tested).
+``SKIMO_FUSED=0`` (``device.fused_enabled``) runs every module's plain-autograd reference
+instead (``MLP._plain``, ``Critic._plain``): the A/B of issue 28 that keeps these functions.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ import torch
 from torch import Tensor, nn
 
 from skimo_cli.engine import native
+from skimo_cli.engine.device import fused_enabled
 
 ACTIVATIONS = ("elu", "relu", "silu", "tanh")
 
@@ -319,7 +322,8 @@ class MLP(nn.Module):
 
     Orthogonal init gain 1 and zero bias for every layer except the last, whose gain is
     ``out_gain`` (1 unless a caller asks otherwise). No output activation. ``forward`` runs
-    the chunked fused kernel (:class:`_FusedMLP`); ``_plain`` is the plain-autograd reference.
+    the chunked fused kernel (:class:`_FusedMLP`); ``_plain`` is the plain-autograd reference
+    (used for silu and under ``SKIMO_FUSED=0``).
     """
 
     def __init__(
@@ -354,7 +358,8 @@ class MLP(nn.Module):
         """x [..., in] -> [..., out]."""
         lead = x.shape[:-1]
         x2 = x.reshape(-1, self.in_dim).contiguous()
-        if self.activation == "silu":  # derivative not recoverable from the output: autograd
+        # silu: its derivative is not recoverable from the output, so plain autograd
+        if self.activation == "silu" or not fused_enabled():
             return self._plain(x2).view(*lead, self.out_dim)
         first = self.linears[0]
         return self._fused(x2, first.weight, first.bias, 1).view(*lead, self.out_dim)
@@ -368,7 +373,7 @@ class MLP(nn.Module):
         computed once per group.
         """
         g, k, d1 = x.shape
-        if self.activation == "silu":
+        if self.activation == "silu" or not fused_enabled():
             return self.forward(torch.cat([x, extra[:, None].expand(g, k, -1)], -1))
         w0, b0 = self.linears[0].weight, self.linears[0].bias
         group_bias = torch.addmm(b0, extra, w0[d1:])  # [G, out_1]
@@ -559,6 +564,8 @@ class Critic(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """x [..., in] -> [E, ...] (one scalar per head)."""
+        if not fused_enabled():
+            return self._plain(x)
         lead = x.shape[:-1]
         x2 = x.reshape(-1, x.shape[-1])
         e = self.num_heads
