@@ -149,10 +149,9 @@ def print_rows(rows: list[tuple[str, str]]) -> None:
 
 def train_job(tmp, episode_length: int, name: str, preset_name: str = "maze"):
     """A downstream ``TrainRun`` on a Table 2 preset (Maze: N = 10; Kitchen: N = 3) with random
-    weights (speed does not depend on them) in the folder ``tmp``, its schedules at their end
-    (full planning horizon, past warm-up) and
-    no evaluation, checkpoint or plan log due and the warm-up burst done: what ``train.py`` and
-    ``threads.py`` time."""
+    weights (speed does not depend on them) in the folder ``tmp``: its schedules at their end
+    (full planning horizon, past warm-up), the warm-up burst done, no evaluation, checkpoint or
+    plan log due. What ``train.py`` and ``threads.py`` time."""
     import torch
 
     from skimo_cli.engine.loops.downstream import TrainRun

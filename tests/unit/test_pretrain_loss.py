@@ -358,22 +358,15 @@ def test_plain_reference_mlp_helper_matches_fused() -> None:
     torch.testing.assert_close(model.world.encoder(x), ref, atol=1e-6, rtol=1e-6)
 
 
-def _maze_loss_and_grads():
-    """Eq. 5 on a debug Maze batch: the model, its batch, config and trainable parameters, the
-    total loss and its gradients."""
+def test_pretrain_loss_gradients_equal_the_literal_reference() -> None:
+    """Every parameter's gradient of Eq. 5 (joint training, the Maze MLP skill encoder) matches
+    the literal per-step loss of test_pretrain_loss.py, 1/N hook included."""
     preset = load_preset("maze", ["debug"])
     model, cfg = build_model(preset), preset.pretrain
     batch = make_batch(preset, 8)
     params = [p for p in model.parameters() if p.requires_grad]
     losses, _ = pretrain_loss(model, batch, cfg, gen(3))
-    grads = torch.autograd.grad(losses.total, params, allow_unused=True)
-    return model, batch, cfg, params, losses.total, grads
-
-
-def test_pretrain_loss_gradients_equal_the_literal_reference() -> None:
-    """Every parameter's gradient of Eq. 5 (joint training, the Maze MLP skill encoder) matches
-    the literal per-step loss of test_pretrain_loss.py, 1/N hook included."""
-    model, batch, cfg, params, _total, got = _maze_loss_and_grads()
+    got = torch.autograd.grad(losses.total, params, allow_unused=True)
     ref = reference_loss(model, batch, cfg, 3)
     assert cfg.joint_training
     n = cfg.num_skills
