@@ -189,8 +189,8 @@ def test_labels_name_only_what_sets_a_run_apart_and_its_pretraining():
     assert labels == ["pretrained=step_000004000"] * 2 + ["pretrained=step_000001000"]
     labels = group_labels([kitchen(), kitchen(), kitchen()], [a, c, b])
     assert labels == [
-        "pretrained=20261223-pretrain/checkpoints/step_000004000",
-        "pretrained=20261224-pretrain/checkpoints/step_000004000",
+        "pretrained=20261223-pretrain/step_000004000",
+        "pretrained=20261224-pretrain/step_000004000",
         "pretrained=step_000001000",
     ]
     # other presets too: the pre-training named only where it is not the common one

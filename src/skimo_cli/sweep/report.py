@@ -224,8 +224,9 @@ CADENCE_FIELDS = frozenset(
 
 def _pretrained_names(paths: list[str]) -> list[str]:
     """Each pre-training path by its shortest trailing part no other path shares, without the
-    checkpoint suffix ("step_000004000", "20261223-pretrain/step_000004000")."""
-    parts = [Path(p).with_suffix("").parts for p in paths]
+    checkpoint suffix and the run's ``checkpoints`` folder ("step_000004000",
+    "20261223-pretrain/step_000004000")."""
+    parts = [tuple(x for x in Path(p).with_suffix("").parts if x != "checkpoints") for p in paths]
     out = []
     for mine in parts:
         for n in range(1, len(mine) + 1):
