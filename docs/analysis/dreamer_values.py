@@ -70,9 +70,9 @@ def report(target: str, steps: int) -> None:
     print(f"{ck['path']} (env step {ck['step']}, {x.shape[0]} windows)")
     print(f"  real states: |stoch mean| {posts.mean.abs().mean():.2f}  std {posts.std.mean():.3f}  "
           f"V {nets.critic(f).mean():.1f}  R {nets.reward(f).mean():.4f}")  # fmt: skip
+    h_prior = learner.frozen.encode(x.reshape(-1, x.shape[-1]))
     for who in ("actor", "prior"):
         state = posts.flatten()
-        h_prior = learner.frozen.encode(x.reshape(-1, x.shape[-1]))
         for k in range(steps):
             if who == "actor":
                 a = nets.actor(state.feat()).rsample(g)

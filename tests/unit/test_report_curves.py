@@ -193,6 +193,10 @@ def test_labels_name_only_what_sets_a_run_apart_and_its_pretraining():
         "pretrained=20261224-pretrain/step_000004000",
         "pretrained=step_000001000",
     ]
+    # the checkpoints/ folder stays where dropping it would name two pre-trainings alike
+    d = ("sha-d", "/other/20261224-pretrain/step_000004000.pt")
+    labels = group_labels([kitchen(), kitchen()], [c, d])
+    assert labels[0] != labels[1] and "checkpoints" in labels[0]
     # other presets too: the pre-training named only where it is not the common one
     mis = _preset(base="misaligned_kitchen")
     assert group_labels([kitchen(), mis, kitchen()], [a, a, b]) == [

@@ -225,8 +225,10 @@ CADENCE_FIELDS = frozenset(
 def _pretrained_names(paths: list[str]) -> list[str]:
     """Each pre-training path by its shortest trailing part no other path shares, without the
     checkpoint suffix and the run's ``checkpoints`` folder ("step_000004000",
-    "20261223-pretrain/step_000004000")."""
-    parts = [tuple(x for x in Path(p).with_suffix("").parts if x != "checkpoints") for p in paths]
+    "20261223-pretrain/step_000004000"; kept where dropping it would make two paths alike)."""
+    full = [Path(p).with_suffix("").parts for p in paths]
+    short = [q[:-2] + q[-1:] if len(q) > 1 and q[-2] == "checkpoints" else q for q in full]
+    parts = short if len(set(short)) == len(set(full)) else full
     out = []
     for mine in parts:
         for n in range(1, len(mine) + 1):
