@@ -131,6 +131,31 @@ def test_same_seed_same_run_and_resume(tmp_path, pretrained):
     assert all(torch.equal(wa[k], wc[k]) for k in wa)
 
 
+def test_periodic_evaluations_see_new_starts_and_resume_alike(tmp_path, pretrained, monkeypatch):
+    """The k-th periodic evaluation resets with the seeds after evaluation k-1's (the official
+    trainer's eval env resets on without a seed), so two evaluations of one run do not replay one
+    start; an interrupted and resumed run evaluates with the same seeds as an unbroken one."""
+    from skimo_cli.engine.loops import evaluate as ev
+
+    seen: list[list[int]] = []
+    original = ev.run_episodes
+
+    def recording(*args, **kwargs):
+        results = original(*args, **kwargs)
+        seen.append([r["reset_seed"] for r in results])
+        return results
+
+    monkeypatch.setattr(ev, "run_episodes", recording)
+    extra = ("--set", "rl.eval_every=100", "--set", "rl.eval_episodes=2")
+    _train(tmp_path / "a", pretrained, *extra)
+    unbroken, seen[:] = list(seen), []
+    assert unbroken == [[10_000, 10_001], [10_002, 10_003], [10_004, 10_005], [10_006, 10_007]]
+    c = json.loads(_train(tmp_path / "c", pretrained, *extra, "--steps", "200").stdout)["runs"][0]
+    res = runner.invoke(app, ["train", "--resume", c["run"], "--steps", "400", "--json"])
+    assert res.exit_code == 0, res.output
+    assert seen == unbroken
+
+
 def test_interrupted_train_resumes_its_log_at_the_checkpoint(tmp_path, pretrained):
     """Stopped inside the episode after the checkpoint at step 200: the resumed run's log
     starts there, every env step is logged once, and no MCAP file is left without messages

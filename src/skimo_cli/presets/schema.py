@@ -541,7 +541,11 @@ class RLConfig(_Frozen):
         default=5000, gt=0, description="Env steps between evaluation episodes."
     )
     eval_episodes: int = Field(
-        default=1, gt=0, description="Episodes per periodic evaluation (official: 1)."
+        default=1,
+        gt=0,
+        description="Episodes per periodic evaluation (official: 1). Each evaluation resets with "
+        "new seeds (run seed + 10,000 + k * eval_episodes + i for the k-th, from 0), as the "
+        "official eval env resets on without a seed; `skimo eval` lists each episode's reset_seed.",
     )
     checkpoint_every: int = Field(
         default=50_000,

@@ -310,12 +310,21 @@ class TrainRun:
 
     @torch.no_grad()
     def evaluate(self, episodes: int) -> dict[str, Any]:
-        """Evaluation episodes without exploration noise (periodic evaluation, §5)."""
+        """Evaluation episodes without exploration noise (periodic evaluation, §5).
+
+        The k-th periodic evaluation (k = 1, 2, ...: ``next_eval`` = k * eval_every when it
+        falls due) resets its episodes with the seeds after those of evaluation k - 1, so each
+        evaluation sees new starts, as the official trainer's eval env does (seeded once, then
+        reset on without a seed); a fixed seed showed every evaluation of a run the same start.
+        Still a function of the run's seed alone, so a resumed run evaluates as an unbroken one.
+        """
         from skimo_cli.engine.loops.evaluate import run_episodes, summarize
 
         gen = torch.Generator(device=self.device).manual_seed(self.seed + 1000 + self.env_step)
+        k = max(1, self.next_eval // max(1, self.rl.eval_every))
         results = run_episodes(
-            self.agent, self._eval_env(), self.preset, episodes, seed=self.seed + 10_000,
+            self.agent, self._eval_env(), self.preset, episodes,
+            seed=self.seed + 10_000 + (k - 1) * episodes,
             generator=gen, schedule_step=self.schedule_step,
         )  # fmt: skip
         return {"episodes": results, **summarize(results, self.spec.score_name)}

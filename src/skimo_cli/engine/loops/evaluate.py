@@ -90,7 +90,8 @@ def run_episodes(
     ``sample_skills``: skills are samples of the agent's policy, as in warm-up (``skimo eval
     --policy prior``: the pre-trained skill prior's own samples), instead of the evaluation
     choice (CEM without noise, or the policy's mode).
-    Returns per-episode ``{"episode", "return", "score", "length", "success"}`` plus, for
+    Returns per-episode ``{"episode", "reset_seed", "return", "score", "length", "success"}``
+    plus, for
     tasks made of subtasks, ``subtask/<name>`` flags (:func:`subtask_flags`; in-order credit),
     for Kitchen the subtasks brought to their goal in any order (``reached``,
     ``reached_count``, ``first_reached``), and for tasks
@@ -128,6 +129,7 @@ def run_episodes(
         results.append(
             {
                 "episode": i,
+                "reset_seed": seed + i,  # env.reset(seed=...) of this episode: replays its start
                 "return": ret,
                 "score": spec.score_scale * ret,
                 "length": t,
