@@ -1,0 +1,150 @@
+name: kitchen
+description: 'Kitchen (Franka kitchen): microwave, kettle, bottom burner, light switch
+  in order (Table 2, FrankaKitchen column).'
+overlays: []
+seed: 2
+env:
+  kind: kitchen
+  gym_id: skimo/Kitchen-v0
+  dataset: kitchen
+  obs_dim: 30
+  action_dim: 9
+  episode_length: 280
+  tasks:
+  - microwave
+  - kettle
+  - bottom burner
+  - light switch
+  reward: 1 per subtask completed in the listed order; the episode ends when all four
+    are done
+  state_normalization: false
+  goal: null
+  start: null
+  start_range: null
+  reward_scale: 1.0
+model:
+  num_layers: 5
+  activation: elu
+  hidden_dim: 128
+  state_embed_dim: 256
+  skill_dim: 10
+  skill_horizon: 10
+  low_level: skills
+  skill_decoder: closed_loop
+  dynamics: skill
+  skill_encoder: lstm
+  skill_encoder_hidden_dim: 128
+  state_encoder_layers: 5
+  obs_decoder_layers: 5
+  low_level_encoder: separate
+  mean_bound: 5.0
+  log_std_min: -10.0
+  log_std_max: 2.0
+  kl_samples: 100
+  max_divergence: 100.0
+pretrain:
+  batch_size: 512
+  minibatches_per_step: 5
+  steps: 200000
+  num_skills: 3
+  lr: 0.001
+  separate_lr: 0.001
+  encoder_kl_coef: 0.0001
+  recon_coef: 1.0
+  consistency_coef: 2.0
+  bc_coef: 2.0
+  rho: 0.5
+  prior_coef: 1.0
+  joint_training: true
+  grad_clip: 100.0
+  adam_eps: 1.0e-07
+  target_update_freq: 2
+  target_tau: 0.01
+  val_fraction: 0.01
+  log_every: 100
+  val_every: 500
+  checkpoint_every: 5000
+  checkpoint_minutes: 10.0
+  log_windows: 4
+rl:
+  model_lr: 0.001
+  actor_lr: 0.001
+  planning_horizon: 3
+  batch_size: 256
+  minibatches_per_update: 10
+  alpha: 0.5
+  alpha_lr: 0.0
+  target_divergence: null
+  warmup_steps: 5000
+  env_steps_per_update: 500
+  buffer_size: 1000000
+  target_update_freq: 2
+  target_tau: 0.01
+  gamma: 0.99
+  rho: 0.5
+  consistency_coef: 2.0
+  reward_coef: 0.5
+  value_coef: 0.1
+  reward_value_terms: official
+  actor_objective: imagined
+  prior_reg_critic: false
+  grad_clip: null
+  algorithm: skimo
+  world_model_init: pretrained
+  policy_init: prior
+  use_prior: true
+  policy_std: null
+  td_done_mask: true
+  warmup_policy: policy
+  freeze_model: false
+  use_cem: false
+  sac: false
+  sac_critic_hidden_dim: null
+  sac_critic_layers: null
+  warmup_update_burst: true
+  refit_obs_decoder: true
+  total_steps: 250000
+  eval_every: 25000
+  eval_episodes: 1
+  checkpoint_every: 25000
+  checkpoint_minutes: 10.0
+  plan_log_every: 10000
+  log_env_steps: true
+  log_rotate_steps: 250000
+cem:
+  iterations: 6
+  num_samples: 512
+  num_policy_trajs: 25
+  num_elites: 64
+  momentum: 0.1
+  temperature: 0.5
+  max_std: 0.5
+  min_std: 0.01
+  std_decay_steps: 25000
+  horizon_decay_steps: 25000
+  std_schedule: lower_bound
+  std_clamp_max: 2.0
+  init_std: 1.0
+  warm_start: false
+  action_selection: gaussian
+  eval_selection: elite
+  clamp: 0.999
+eval:
+  episodes: 10
+  render_size: 256
+  video_fps: 30
+dreamer:
+  deter_dim: 200
+  stoch_dim: 30
+  units: 400
+  embed_dim: 256
+  encoder_hidden: 256
+  free_nats: 3.0
+  kl_scale: 1.0
+  lambda_: 0.95
+  imagine_horizon: 15
+  sequence_length: 50
+  model_lr: 0.0006
+  actor_lr: 8.0e-05
+  critic_lr: 8.0e-05
+  expl_noise: 0.3
