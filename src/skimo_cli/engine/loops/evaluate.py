@@ -91,8 +91,7 @@ def run_episodes(
     --policy prior``: the pre-trained skill prior's own samples), instead of the evaluation
     choice (CEM without noise, or the policy's mode).
     Returns per-episode ``{"episode", "reset_seed", "return", "score", "length", "success"}``
-    plus, for
-    tasks made of subtasks, ``subtask/<name>`` flags (:func:`subtask_flags`; in-order credit),
+    plus, for tasks made of subtasks, ``subtask/<name>`` flags (:func:`subtask_flags`; in-order credit),
     for Kitchen the subtasks brought to their goal in any order (``reached``,
     ``reached_count``, ``first_reached``), and for tasks
     with a goal distance (Maze) ``distance_final`` and ``distance_min`` over the episode.
