@@ -224,3 +224,36 @@ def test_labels_name_only_what_sets_a_run_apart_and_its_pretraining():
         "action_selection=elite, init_std=2",
         "action_selection=elite, num_elites=5, num_samples=0",
     ]
+
+
+def test_a_folder_of_links_to_runs_finds_each_run_once(tmp_path):
+    """`skimo report` over a comparison folder of symbolic links to runs kept elsewhere finds
+    them (Path.rglob does not follow links before Python 3.13), each real run once, and a link
+    back up the tree does not loop."""
+    import json
+    import os
+
+    from skimo_cli.sweep.report import _train_runs_below
+
+    store = tmp_path / "store"
+    runs = []
+    for name in ("a", "b"):
+        d = store / "maze" / name
+        (d / "checkpoints").mkdir(parents=True)
+        (d / "config.yaml").write_text("seed: 0\n")
+        (d / "manifest.json").write_text(json.dumps({"command": "train --preset maze"}))
+        runs.append(d)
+    pre = store / "maze" / "p"  # a pre-training run is not a training run
+    pre.mkdir()
+    (pre / "config.yaml").write_text("seed: 0\n")
+    (pre / "manifest.json").write_text(json.dumps({"command": "pretrain --preset maze"}))
+    cmp_dir = tmp_path / "compare"
+    (cmp_dir / "group1").mkdir(parents=True)
+    os.symlink(runs[0], cmp_dir / "group1" / "seed0")
+    os.symlink(runs[0], cmp_dir / "group1" / "again")  # the same run twice
+    os.symlink(runs[1], cmp_dir / "b")
+    os.symlink(pre, cmp_dir / "p")
+    os.symlink(cmp_dir, cmp_dir / "group1" / "loop")  # a cycle
+    found = _train_runs_below(cmp_dir)
+    assert sorted(os.path.realpath(p) for p in found) == sorted(os.path.realpath(r) for r in runs)
+    assert _train_runs_below(store) == sorted(runs)

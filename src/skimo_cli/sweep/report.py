@@ -93,9 +93,24 @@ def _is_train_run(path: Path) -> bool:
 
 
 def _train_runs_below(root: Path) -> list[Path]:
+    """Every training run under ``root``, following symbolic links to folders (a comparison
+    folder of links to runs elsewhere is the usual way to group them), each real folder once."""
     if _is_train_run(root):
         return [root]
-    return sorted(p.parent for p in root.rglob("manifest.json") if _is_train_run(p.parent))
+    import os
+
+    found: list[Path] = []
+    seen: set[str] = set()
+    for folder, subdirs, files in os.walk(root, followlinks=True):
+        real = os.path.realpath(folder)
+        if real in seen:  # a link back up the tree, or two links to one run
+            subdirs[:] = []
+            continue
+        seen.add(real)
+        if "manifest.json" in files and _is_train_run(Path(folder)):
+            found.append(Path(folder))
+            subdirs[:] = [d for d in subdirs if d not in ("checkpoints", "logs", "eval")]
+    return sorted(found)
 
 
 def load_run(path: Path) -> RunData:
