@@ -240,3 +240,20 @@ def test_train_against_a_debug_pretraining_says_which_fields_differ(tmp_path):
     auto = runner.invoke(app, ["train", "--preset", "maze", "--runs-dir", str(tmp_path / "runs")])
     assert auto.exit_code == 6
     assert "skipped " + run.split("/")[-1] + " (maze + debug: " in auto.stderr
+
+
+def test_a_stop_request_says_where_the_loop_stops(capsys):
+    """SIGTERM sets the stop flag (the loop checkpoints there) and names where it stops:
+    `skimo train` stops at the episode's end, which can be long, so it says so."""
+    import os
+    import signal
+
+    from skimo_cli.cli.common import graceful_stop
+
+    before = signal.getsignal(signal.SIGTERM)
+    with graceful_stop("this episode") as should_stop:
+        assert not should_stop()
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert should_stop()
+    assert "stopping after this episode (checkpoint + logs)" in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGTERM) is before  # the previous handler is back

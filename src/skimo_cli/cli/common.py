@@ -147,8 +147,9 @@ def progress_bar(
 
 
 @contextmanager
-def graceful_stop() -> Iterator[Callable[[], bool]]:
+def graceful_stop(after: str = "this step") -> Iterator[Callable[[], bool]]:
     """SIGINT/SIGTERM ask the loop to stop after the current step (a second Ctrl-C aborts).
+    ``after`` names where the loop stops in the message (training: at the episode's end).
 
     Yields ``should_stop()``; the loop then writes its final checkpoint and closes its logs.
     """
@@ -159,7 +160,7 @@ def graceful_stop() -> Iterator[Callable[[], bool]]:
         if state["stop"] and signum == signal.SIGINT:
             raise KeyboardInterrupt
         state["stop"] = True
-        con.print("[yellow]stopping after this step (checkpoint + logs); Ctrl-C again to abort[/]")
+        con.print(f"[yellow]stopping after {after} (checkpoint + logs); Ctrl-C again to abort[/]")
 
     previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:

@@ -74,7 +74,7 @@ def train(
     """Learn the downstream task in skill space with the pre-trained skill dynamics model."""
     con = err_console()
     with (
-        graceful_stop() as should_stop,
+        graceful_stop("this episode") as should_stop,
         loop_progress("train", con, unit="env steps") as prog,
     ):
         from skimo_cli.engine.loops.hooks import TrainHooks
