@@ -30,6 +30,7 @@ import csv
 import io
 import json
 import math
+import os
 import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -97,8 +98,6 @@ def _train_runs_below(root: Path) -> list[Path]:
     folder of links to runs elsewhere is the usual way to group them), each real folder once."""
     if _is_train_run(root):
         return [root]
-    import os
-
     found: list[Path] = []
     seen: set[str] = set()
     for folder, subdirs, files in os.walk(root, followlinks=True):
